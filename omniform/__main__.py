@@ -1,0 +1,5 @@
+import sys
+
+from omniform.cli import main
+
+sys.exit(main())

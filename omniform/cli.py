@@ -1,0 +1,56 @@
+"""The ``omniform`` command line: one subcommand per process or job.
+
+Each subcommand lives in its own module exposing ``configure(parser)`` and ``run_cli(args) -> int``;
+the modules are imported when the parser is built, and keep their heavy imports (zenoh, OpenCV,
+matplotlib) inside functions, so ``omniform --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from omniform import __version__
+
+# (subcommand, module, one-line help)
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("scenarios", "omniform.deploy.scenario_cli", "list the shipped scenarios, or check a file"),
+    (
+        "baseline",
+        "omniform.world_sim.baseline",
+        "perfect-perception closed loop of a scenario (no images): trajectory, metrics, plot",
+    ),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="omniform",
+        description=(
+            "Leader-follower formations of unicycle robots with omnidirectional visual servoing; "
+            "every robot its own process over Zenoh."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"omniform {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module, help_text in COMMANDS:
+        mod = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.configure(p)
+        p.set_defaults(_run=mod.run_cli)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 2
+    return int(args._run(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
