@@ -288,7 +288,7 @@ def interaction_matrix(xy: ArrayLike, xi: float, depth_z: float | ArrayLike) -> 
     ``depth_z < 0`` is ``H @ (v_f, omega_f)`` for a follower moving with ``(v_f, omega_f)``.
 
     ``H = -[[(1 - rho x^2)/lambda, -y], [-rho x y / lambda, x]]`` with ``lambda = Z / z``.
-    Rows are NaN where the ray misses the plane (at or above the horizon).
+    All NaN where the ray misses the plane (at or above the horizon).
     """
     p = _as_points(xy, 2, "xy")
     lam = lambda_for_depth(p, xi, depth_z)
@@ -299,7 +299,7 @@ def interaction_matrix(xy: ArrayLike, xi: float, depth_z: float | ArrayLike) -> 
     H[..., 0, 1] = y
     H[..., 1, 0] = rh * x * y / lam
     H[..., 1, 1] = -x
-    return H
+    return np.where(np.isnan(lam)[..., None, None], np.nan, H)
 
 
 def feedforward_matrix(xy: ArrayLike, xi: float, depth_z: float | ArrayLike) -> FloatArray:
@@ -319,7 +319,7 @@ def feedforward_matrix(xy: ArrayLike, xi: float, depth_z: float | ArrayLike) -> 
     G[..., 1, 0] = -rh * x * y / lam
     G[..., 1, 1] = (1.0 - rh * y * y) / lam
     G[..., 1, 2] = x
-    return G
+    return np.where(np.isnan(lam)[..., None, None], np.nan, G)
 
 
 def to_polar(xy: ArrayLike) -> FloatArray:
@@ -368,4 +368,4 @@ def polar_interaction(ra: ArrayLike, xi: float, depth_z: float | ArrayLike) -> F
     Hp[..., 0, 1] = 0.0
     Hp[..., 1, 0] = np.sin(a) / (r_safe * lam)
     Hp[..., 1, 1] = -1.0
-    return Hp
+    return np.where((np.isnan(lam) | ~(r > 0.0))[..., None, None], np.nan, Hp)
