@@ -28,7 +28,7 @@ def test_flags_to_config() -> None:
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("mode")) == "client"
-    assert BusOptions(**{"mode": "client", "connect": opts.connect}).to_args() == [
+    assert BusOptions(mode="client", connect=opts.connect).to_args() == [
         "--mode",
         "client",
         "--connect",
