@@ -1,0 +1,80 @@
+"""``omniform robot {leader,follower} NAME SCENARIO``: one robot as its own process.
+
+The robot joins the Zenoh network from the shared bus flags; on separate machines start it with
+``--connect tcp/<router-host>:7447``. SIGINT and SIGTERM stop it cleanly (token undeclared,
+session closed); it exits by itself when the world's clock says the run is over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from omniform.bus import BusError, add_bus_arguments, make_config, options_from_args
+
+ROLES = ("leader", "follower")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("role", choices=ROLES, help="the robot's role in the scenario")
+    parser.add_argument("name", help="the robot's name in the scenario")
+    parser.add_argument("scenario", help="scenario file or shipped scenario name")
+    parser.add_argument(
+        "--first-wait",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="wall seconds to wait for the world's first message (default 120)",
+    )
+    parser.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="give up after this many wall seconds without a message (default 30)",
+    )
+    parser.add_argument("--verbose", "-v", action="store_true", help="log at INFO level")
+    add_bus_arguments(parser)
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from omniform.deploy.scenario import ScenarioError, load_scenario
+    from omniform.robots.runtime import LoopBounds
+
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format=f"%(asctime)s {args.name} %(levelname)s %(message)s",
+    )
+    try:
+        scenario = load_scenario(args.scenario)
+        robot = scenario.robot(args.name)
+    except (ScenarioError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if robot.role != args.role:
+        print(
+            f"error: {scenario.source}: robot {args.name!r} is a {robot.role}, not a {args.role}",
+            file=sys.stderr,
+        )
+        return 2
+    if not (args.first_wait > 0 and args.idle_timeout > 0):
+        print("error: --first-wait and --idle-timeout must be > 0", file=sys.stderr)
+        return 2
+    try:
+        conf = make_config(options_from_args(args))
+    except BusError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    bounds = LoopBounds(
+        first_wait=args.first_wait,
+        idle_timeout=args.idle_timeout,
+        max_messages=scenario.world.steps + 1000,
+    )
+    if args.role == "leader":
+        from omniform.robots.leader import serve as serve_leader
+
+        return serve_leader(scenario, args.name, conf, bounds)
+    from omniform.robots.follower import serve as serve_follower
+
+    return serve_follower(scenario, args.name, conf, bounds)

@@ -1,0 +1,389 @@
+"""The follower process: its own camera in, its own command and telemetry out, nothing else.
+
+A follower sees the world only through its own omnidirectional camera. Per frame it decodes the
+wire message (a malformed one is counted and dropped), runs the perception pipeline
+(``FollowerPerception.process_image`` for ``mono8``, ``process_features`` for ``features``) and
+the controller the scenario names, and answers with a :class:`CmdVel` whose ``seq`` is the
+frame's tick. A lost leader, or no fresh gated estimate, gives a stop. It also publishes an
+:class:`Estimate` telemetry message (its leader estimate, the segmentation summary, per-stage
+timings in seconds, among them ``latency``: frame received -> command published, wall time).
+
+What it can touch is exactly :class:`FollowerKeys`: its own camera (in), the world clock (in, to
+know when the run is over), its own ``cmd_vel`` and ``estimate`` (out) and its liveliness token.
+It never subscribes to the truth or to another robot's keys; :func:`run` receives only those key
+names. From the scenario it uses its own entry, the world's camera/robot geometry and the start
+poses of itself and its leader (to initialise the leader track), nothing during the run.
+
+    omniform robot follower NAME SCENARIO --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from omniform.bus import Keys
+from omniform.deploy.scenario import RobotSpec, Scenario, WorldSpec
+from omniform.perception.camera import CameraModel
+from omniform.robots.mailbox import Latest
+from omniform.robots.runtime import (
+    LoopBounds,
+    NodeStats,
+    command_publisher,
+    payload_bytes,
+    stop_on_signals,
+    telemetry_publisher,
+)
+from omniform.wire import (
+    CameraFrame,
+    CmdVel,
+    Estimate,
+    WireError,
+    decode_camera_frame,
+    decode_clock,
+    encode,
+)
+
+__all__ = [
+    "FollowerError",
+    "FollowerKeys",
+    "FollowerNode",
+    "FollowerOutput",
+    "run",
+]
+
+log = logging.getLogger("omniform.follower")
+
+
+class FollowerError(ValueError):
+    """The named robot is not a follower of the scenario."""
+
+
+@dataclass(frozen=True)
+class FollowerKeys:
+    """Every key a follower touches. Nothing else is ever subscribed or published."""
+
+    camera: str
+    clock: str
+    cmd_vel: str
+    estimate: str
+    alive: str
+
+    @classmethod
+    def of(cls, keys: Keys, name: str) -> FollowerKeys:
+        return cls(
+            camera=keys.camera(name),
+            clock=keys.clock,
+            cmd_vel=keys.cmd_vel(name),
+            estimate=keys.estimate(name),
+            alive=keys.alive(name),
+        )
+
+
+class Perception(Protocol):
+    """What the follower needs from ``perception.pipeline.FollowerPerception``."""
+
+    def process_image(self, image: Any, t: float) -> Any: ...
+
+    def process_features(self, ids: Any, uv: Any, t: float) -> Any: ...
+
+
+class Controller(Protocol):
+    """What the follower needs from a ``control`` law."""
+
+    def command(self, xy: Any, d: Any, dt: float) -> Any: ...
+
+    def reset(self) -> None: ...
+
+
+PerceptionFactory = Callable[[CameraModel, Scenario, RobotSpec], Perception]
+ControllerFactory = Callable[[RobotSpec, WorldSpec], Controller]
+
+
+def default_perception(camera: CameraModel, scenario: Scenario, robot: RobotSpec) -> Perception:
+    """The real pipeline (tracking, segmentation, Kalman leader track, feed-forward)."""
+    from omniform.perception.pipeline import FollowerPerception
+
+    return FollowerPerception(camera, scenario.world, robot)
+
+
+def default_controller(robot: RobotSpec, world: WorldSpec) -> Controller:
+    """The law the scenario names (``control.make_controller``)."""
+    from omniform.control import make_controller
+
+    return make_controller(robot, world)
+
+
+def camera_of(frame: CameraFrame) -> CameraModel:
+    """The camera model a frame carries (its calibration travels with it)."""
+    return CameraModel(
+        xi=frame.xi,
+        focal_px=frame.focal_px,
+        cx=frame.cx,
+        cy=frame.cy,
+        width=frame.width,
+        height=frame.height,
+        mount_height=frame.mount_height,
+    )
+
+
+def _finite2(val: Any) -> tuple[float, float]:
+    """Two finite floats (non-finite or missing -> 0); telemetry must be finite on the wire."""
+    try:
+        arr = np.asarray(val, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return (0.0, 0.0)
+    if arr.shape[0] < 2:
+        return (0.0, 0.0)
+    a, b = float(arr[0]), float(arr[1])
+    return (a if math.isfinite(a) else 0.0, b if math.isfinite(b) else 0.0)
+
+
+@dataclass(frozen=True)
+class FollowerOutput:
+    """What one frame yields: the command to publish and the telemetry that explains it."""
+
+    cmd: CmdVel
+    estimate: Estimate
+    stopped: bool
+    reason: str
+
+
+class FollowerNode:
+    """Pure follower logic (no network): camera frame bytes in, command + telemetry out.
+
+    Args:
+        scenario: the run's scenario (its world geometry and this robot's entry are used).
+        name: this follower.
+        perception_factory / controller_factory: injectable for unit tests (defaults: the real
+            pipeline and ``control.make_controller``).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        name: str,
+        perception_factory: PerceptionFactory | None = None,
+        controller_factory: ControllerFactory | None = None,
+    ) -> None:
+        robot = scenario.robot(name)
+        if robot.role != "follower":
+            raise FollowerError(f"robot {name!r} has role {robot.role!r}, not follower")
+        self.scenario = scenario
+        self.robot = robot
+        self.name = name
+        self._perception_factory = perception_factory or default_perception
+        self.controller = (controller_factory or default_controller)(robot, scenario.world)
+        self.perception: Perception | None = None
+        self.camera: CameraModel | None = None
+        self.last_seq = -1
+        self.last_t: float | None = None
+        self.stats = NodeStats()
+        self.stats.extra.update(frames=0, lost=0, not_ok=0, camera_changed=0)
+
+    # -- decoding ---------------------------------------------------------------------------
+
+    def on_payload(self, payload: bytes, received: float | None = None) -> FollowerOutput | None:
+        """Decode one camera message and handle it; None when it was dropped (malformed, not
+        ours, old, or from a different camera than the first frame)."""
+        t0 = time.perf_counter()
+        received = t0 if received is None else received
+        try:
+            frame = decode_camera_frame(payload)
+        except WireError as exc:
+            self.stats.malformed += 1
+            if self.stats.malformed == 1:
+                log.warning("%s: dropping malformed camera frame: %s", self.name, exc)
+            return None
+        decode_s = time.perf_counter() - t0
+        return self.on_frame(frame, received=received, decode_s=decode_s)
+
+    def on_frame(
+        self, frame: CameraFrame, received: float | None = None, decode_s: float = 0.0
+    ) -> FollowerOutput | None:
+        """Perception + control for one decoded frame."""
+        received = time.perf_counter() if received is None else received
+        if frame.robot != self.name:
+            self.stats.ignored += 1
+            return None
+        if frame.seq <= self.last_seq:
+            self.stats.ignored += 1
+            return None
+        cam = camera_of(frame)
+        if self.camera is None:
+            self.camera = cam
+            self.perception = self._perception_factory(cam, self.scenario, self.robot)
+        elif cam != self.camera:
+            # a recalibrated camera invalidates the tracks; treat it as a malformed stream
+            self.stats.extra["camera_changed"] += 1
+            self.stats.malformed += 1
+            return None
+        perception = self.perception
+        if perception is None:  # pragma: no cover - set above
+            return None
+        self.stats.handled += 1
+        self.stats.extra["frames"] += 1
+        dt = self.scenario.world.dt
+        if self.last_t is not None and frame.t > self.last_t:
+            dt = frame.t - self.last_t
+        self.last_seq = frame.seq
+        self.last_t = frame.t
+
+        t_p = time.perf_counter()
+        if frame.encoding == "mono8":
+            est = perception.process_image(frame.image, frame.t)
+        else:
+            est = perception.process_features(frame.ids, frame.uv, frame.t)
+        perception_s = time.perf_counter() - t_p
+
+        t_c = time.perf_counter()
+        lost = bool(getattr(est, "lost", True))
+        ok = bool(getattr(est, "ok", False)) and not lost
+        xy = np.asarray(getattr(est, "xy", (math.nan, math.nan)), dtype=np.float64)
+        d = np.asarray(getattr(est, "d", (math.nan, math.nan)), dtype=np.float64)
+        if ok and not (np.all(np.isfinite(xy)) and np.all(np.isfinite(d))):
+            ok = False
+        if lost:
+            self.stats.extra["lost"] += 1
+            self.controller.reset()
+            v, omega, reason = 0.0, 0.0, "leader lost"
+        elif not ok:
+            self.stats.extra["not_ok"] += 1
+            v, omega, reason = 0.0, 0.0, "no fresh estimate"
+        else:
+            c = self.controller.command(xy, d, dt)
+            v, omega, reason = float(c.v), float(c.omega), str(getattr(c, "reason", ""))
+            if not (math.isfinite(v) and math.isfinite(omega)):  # never move on garbage
+                v, omega, reason = 0.0, 0.0, "non-finite command"
+        stopped = v == 0.0 and omega == 0.0 and not ok
+        if stopped:
+            self.stats.stops += 1
+        control_s = time.perf_counter() - t_c
+
+        cmd = CmdVel(robot=self.name, seq=frame.seq, t=frame.t, v=v, omega=omega)
+        timings: dict[str, float] = {}
+        raw = getattr(est, "timings", {}) or {}
+        for k, val in dict(raw).items():
+            if isinstance(k, str) and len(timings) < 56:
+                fv = float(val)
+                if math.isfinite(fv):
+                    timings[str(k)[:64]] = fv
+        timings.update(
+            decode=decode_s,
+            perception=perception_s,
+            control=control_s,
+            latency=time.perf_counter() - received,
+        )
+        telemetry = Estimate(
+            robot=self.name,
+            seq=frame.seq,
+            t=frame.t,
+            ok=ok,
+            lost=lost,
+            xy=_finite2(xy),
+            polar=_finite2(getattr(est, "polar", None)),
+            d=_finite2(d),
+            u_f=_finite2(getattr(est, "u_f", None)),
+            n_tracks=max(0, int(getattr(est, "n_tracks", 0))),
+            n_groups=max(0, int(getattr(est, "n_groups", 0))),
+            timings=timings,
+        )
+        return FollowerOutput(cmd=cmd, estimate=telemetry, stopped=stopped, reason=reason)
+
+
+# ----------------------------------------------------------------------------------------------
+# the process
+
+
+def run(
+    session: Any,
+    node: FollowerNode,
+    keys: FollowerKeys,
+    stop: threading.Event,
+    bounds: LoopBounds | None = None,
+) -> NodeStats:
+    """Serve ``node`` on ``session`` with exactly ``keys`` until the world clock says done,
+    ``stop`` is set (SIGINT/SIGTERM) or a bound is hit."""
+    b = bounds or LoopBounds()
+    frames: Latest[bytes] = Latest()  # a ring of one: only the newest frame matters
+    done = threading.Event()
+    clock_seen = threading.Event()
+
+    def on_clock(sample: Any) -> None:
+        try:
+            clock = decode_clock(payload_bytes(sample))
+        except WireError:
+            return  # the clock only tells us when to leave; a bad one is ignored
+        clock_seen.set()
+        if clock.state == "done":
+            done.set()
+            frames.close()
+
+    cam_sub = session.declare_subscriber(keys.camera, lambda s: frames.put(payload_bytes(s)))
+    clock_sub = session.declare_subscriber(keys.clock, on_clock)
+    cmd_pub = command_publisher(session, keys.cmd_vel)
+    est_pub = telemetry_publisher(session, keys.estimate)
+    token = session.liveliness().declare_token(keys.alive)
+    stats = node.stats
+    last_msg = time.monotonic()
+    seen_any = False
+    try:
+        while True:
+            if stop.is_set():
+                stats.exit_reason = "signal"
+                break
+            if done.is_set():
+                stats.exit_reason = "done"
+                break
+            if stats.handled >= b.max_messages:
+                stats.exit_reason = "max_messages"
+                break
+            if clock_seen.is_set() and not seen_any:
+                seen_any, last_msg = True, time.monotonic()
+            idle = time.monotonic() - last_msg
+            if idle > (b.idle_timeout if seen_any else b.first_wait):
+                stats.exit_reason = "idle"
+                break
+            got = frames.take(b.poll)
+            if got is None:
+                continue
+            seen_any = True
+            last_msg = time.monotonic()
+            payload, received = got
+            out = node.on_payload(payload, received)
+            if out is None:
+                continue
+            cmd_pub.put(encode(out.cmd))
+            est_pub.put(encode(out.estimate))
+            stats.published += 1
+        stats.extra["overwritten"] = frames.overwritten
+    finally:
+        frames.close()
+        token.undeclare()
+        cam_sub.undeclare()
+        clock_sub.undeclare()
+        cmd_pub.undeclare()
+        est_pub.undeclare()
+    return stats
+
+
+def serve(scenario: Scenario, name: str, conf: Any, bounds: LoopBounds | None = None) -> int:
+    """Open a session from ``conf`` and run the follower ``name``; exit status."""
+    import zenoh
+
+    node = FollowerNode(scenario, name)
+    keys = FollowerKeys.of(Keys(scenario.world.name), name)
+    stop = threading.Event()
+    with stop_on_signals(stop), zenoh.open(conf) as session:
+        log.info("follower %s listening on %s", name, keys.camera)
+        stats = run(session, node, keys, stop, bounds)
+    print(f"follower {name}: {stats.summary()}", file=sys.stderr, flush=True)
+    return 0 if stats.exit_reason in ("done", "signal") else 3

@@ -1,0 +1,151 @@
+"""The leader process: answers every world Clock tick with its scheduled command.
+
+The leader drives the scenario's piecewise-constant ``(v, omega)`` schedule
+(``RobotSpec.command_at(t)``). It reads only the world's clock and writes only its own
+``cmd_vel``; in lockstep the world waits for that answer before it steps.
+
+    omniform robot leader NAME SCENARIO --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from omniform.bus import Keys
+from omniform.deploy.scenario import RobotSpec, Scenario
+from omniform.robots.mailbox import Latest
+from omniform.robots.runtime import LoopBounds, NodeStats, command_publisher, payload_bytes
+from omniform.wire import Clock, CmdVel, WireError, decode_clock, encode
+
+__all__ = ["LeaderKeys", "LeaderNode", "run"]
+
+log = logging.getLogger("omniform.leader")
+
+
+class LeaderError(ValueError):
+    """The named robot is not a leader of the scenario."""
+
+
+@dataclass(frozen=True)
+class LeaderKeys:
+    """The only keys a leader touches: the world clock (in), its own cmd_vel (out), its token."""
+
+    clock: str
+    cmd_vel: str
+    alive: str
+
+    @classmethod
+    def of(cls, keys: Keys, name: str) -> LeaderKeys:
+        return cls(clock=keys.clock, cmd_vel=keys.cmd_vel(name), alive=keys.alive(name))
+
+
+class LeaderNode:
+    """Pure leader logic: one :class:`CmdVel` per new clock tick; no network, no clock of its own.
+
+    ``on_clock`` returns the command answering the tick (``seq = tick``), or None for a duplicate
+    or old tick, and for ``state == "done"`` (then :attr:`done` is set).
+    """
+
+    def __init__(self, robot: RobotSpec) -> None:
+        if robot.role != "leader":
+            raise LeaderError(f"robot {robot.name!r} has role {robot.role!r}, not leader")
+        self.robot = robot
+        self.last_tick = -1
+        self.done = False
+        self.stats = NodeStats()
+
+    def on_payload(self, payload: bytes) -> CmdVel | None:
+        """Decode a clock message (malformed: counted, dropped) and answer it."""
+        try:
+            clock = decode_clock(payload)
+        except WireError as exc:
+            self.stats.malformed += 1
+            if self.stats.malformed == 1:
+                log.warning("dropping malformed clock message: %s", exc)
+            return None
+        return self.on_clock(clock)
+
+    def on_clock(self, clock: Clock) -> CmdVel | None:
+        self.stats.handled += 1
+        if clock.state == "done":
+            self.done = True
+            return None
+        if clock.tick <= self.last_tick:
+            self.stats.ignored += 1
+            return None
+        self.last_tick = clock.tick
+        v, omega = self.robot.command_at(clock.t)
+        return CmdVel(robot=self.robot.name, seq=clock.tick, t=clock.t, v=v, omega=omega)
+
+
+def run(
+    session: Any,
+    node: LeaderNode,
+    keys: LeaderKeys,
+    stop: threading.Event,
+    bounds: LoopBounds | None = None,
+) -> NodeStats:
+    """Serve ``node`` on ``session`` until the clock says done, ``stop`` is set, or a bound hits."""
+    b = bounds or LoopBounds()
+    inbox: Latest[bytes] = Latest()
+    sub = session.declare_subscriber(keys.clock, lambda s: inbox.put(payload_bytes(s)))
+    pub = command_publisher(session, keys.cmd_vel)
+    token = session.liveliness().declare_token(keys.alive)
+    stats = node.stats
+    last_msg = time.monotonic()
+    seen_any = False
+    try:
+        while True:
+            if stop.is_set():
+                stats.exit_reason = "signal"
+                break
+            if node.done:
+                stats.exit_reason = "done"
+                break
+            if stats.handled >= b.max_messages:
+                stats.exit_reason = "max_messages"
+                break
+            idle = time.monotonic() - last_msg
+            if idle > (b.idle_timeout if seen_any else b.first_wait):
+                stats.exit_reason = "idle"
+                break
+            got = inbox.take(b.poll)
+            if got is None:
+                continue
+            seen_any = True
+            last_msg = time.monotonic()
+            cmd = node.on_payload(got[0])
+            if cmd is not None:
+                pub.put(encode(cmd))
+                stats.published += 1
+    finally:
+        inbox.close()
+        token.undeclare()
+        sub.undeclare()
+        pub.undeclare()
+    return stats
+
+
+# ----------------------------------------------------------------------------------------------
+# command line (called from omniform.robots.cli)
+
+
+def serve(scenario: Scenario, name: str, conf: Any, bounds: LoopBounds | None = None) -> int:
+    """Open a session from ``conf`` and run the leader ``name``; exit status."""
+    import zenoh
+
+    from omniform.robots.runtime import stop_on_signals
+
+    node = LeaderNode(scenario.robot(name))
+    keys = LeaderKeys.of(Keys(scenario.world.name), name)
+    stop = threading.Event()
+    with stop_on_signals(stop), zenoh.open(conf) as session:
+        log.info("leader %s serving %s", name, keys.cmd_vel)
+        stats = run(session, node, keys, stop, bounds)
+    print(f"leader {name}: {stats.summary()}", file=sys.stderr, flush=True)
+    return 0 if stats.exit_reason in ("done", "signal") else 3

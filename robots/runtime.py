@@ -1,0 +1,118 @@
+"""What the leader and follower processes share: stop handling, counters, the run loop's bounds.
+
+The node logic (``LeaderNode``, ``FollowerNode``) is plain Python over wire messages and is tested
+without a network; ``run(session, ...)`` wires it to a Zenoh session; ``run_cli`` parses flags,
+installs the signal handlers and opens the session.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from types import FrameType
+from typing import Any
+
+__all__ = [
+    "LoopBounds",
+    "NodeStats",
+    "command_publisher",
+    "stop_on_signals",
+    "telemetry_publisher",
+]
+
+
+@dataclass(frozen=True)
+class LoopBounds:
+    """Every robot loop is bounded in time and count.
+
+    Attributes:
+        first_wait: wall seconds to wait for the first message (the world may start later).
+        idle_timeout: wall seconds without any message after which the node gives up.
+        max_messages: hard cap on handled messages (a few more than the scenario's ticks).
+        poll: longest single wait (s), so a stop request is seen promptly.
+    """
+
+    first_wait: float = 120.0
+    idle_timeout: float = 30.0
+    max_messages: int = 10_000_000
+    poll: float = 0.1
+
+
+@dataclass
+class NodeStats:
+    """Counters of one robot process (printed at exit, asserted in tests)."""
+
+    handled: int = 0
+    published: int = 0
+    malformed: int = 0
+    ignored: int = 0
+    stops: int = 0
+    exit_reason: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        parts = [
+            f"handled={self.handled}",
+            f"published={self.published}",
+            f"malformed={self.malformed}",
+            f"ignored={self.ignored}",
+            f"stops={self.stops}",
+        ]
+        parts += [f"{k}={v}" for k, v in self.extra.items()]
+        return f"exit={self.exit_reason} " + " ".join(parts)
+
+
+@contextmanager
+def stop_on_signals(stop: threading.Event) -> Iterator[threading.Event]:
+    """Within the block, SIGINT and SIGTERM set ``stop`` instead of killing the process (main
+    thread only); the previous handlers are restored afterwards."""
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        del signum, frame
+        stop.set()
+
+    previous: dict[int, Any] = {}
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+    try:
+        yield stop
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old)
+
+
+def command_publisher(session: Any, key: str) -> Any:
+    """Commands travel reliably, at a high priority, without batching (express)."""
+    import zenoh
+
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.INTERACTIVE_HIGH,
+        reliability=zenoh.Reliability.RELIABLE,
+        express=True,
+    )
+
+
+def telemetry_publisher(session: Any, key: str) -> Any:
+    """Telemetry may be dropped under congestion and yields to everything else."""
+    import zenoh
+
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.DATA_LOW,
+    )
+
+
+def payload_bytes(sample: Any) -> bytes:
+    """The payload of a zenoh sample as bytes."""
+    return bytes(sample.payload.to_bytes())
+
+
+Callback = Callable[[Any], None]

@@ -1,0 +1,469 @@
+"""Robot node logic without a network: the leader's schedule, the follower's frame -> command path,
+malformed input, and the keys each node may touch (an in-memory fake session stands in for
+Zenoh, as dora's MockNode does)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from omniform.bus import Keys
+from omniform.deploy.scenario import RobotSpec, Scenario, load_scenario
+from omniform.perception.camera import CameraModel
+from omniform.robots.follower import FollowerError, FollowerKeys, FollowerNode
+from omniform.robots.follower import run as run_follower
+from omniform.robots.leader import LeaderError, LeaderKeys, LeaderNode
+from omniform.robots.leader import run as run_leader
+from omniform.robots.mailbox import Latest
+from omniform.robots.runtime import LoopBounds
+from omniform.wire import (
+    CameraFrame,
+    Clock,
+    decode_cmd_vel,
+    decode_estimate,
+    encode,
+)
+
+# ----------------------------------------------------------------------------------------------
+# fakes
+
+
+@dataclass(frozen=True)
+class FakeEstimate:
+    t: float
+    ok: bool
+    lost: bool
+    xy: np.ndarray
+    d: np.ndarray
+    polar: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    u_f: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    n_tracks: int = 0
+    n_groups: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class FakePerception:
+    """Returns the estimates a test scripts, and records which entry point was used."""
+
+    def __init__(self, script: Callable[[float], FakeEstimate]) -> None:
+        self.script = script
+        self.calls: list[str] = []
+
+    def process_image(self, image: Any, t: float) -> FakeEstimate:
+        assert image.dtype == np.uint8
+        self.calls.append("image")
+        return self.script(t)
+
+    def process_features(self, ids: Any, uv: Any, t: float) -> FakeEstimate:
+        assert ids.shape[0] == uv.shape[0]
+        self.calls.append("features")
+        return self.script(t)
+
+
+@dataclass(frozen=True)
+class FakeCommand:
+    v: float
+    omega: float
+    saturated: bool = False
+    reason: str = ""
+
+
+class FakeController:
+    """v = x, omega = y of the leader position: makes it visible which inputs were used."""
+
+    def __init__(self) -> None:
+        self.resets = 0
+        self.calls: list[tuple[float, float, float]] = []
+
+    def command(self, xy: Any, d: Any, dt: float) -> FakeCommand:
+        self.calls.append((float(xy[0]), float(d[0]), dt))
+        return FakeCommand(float(xy[0]), float(xy[1]))
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def ok_estimate(t: float) -> FakeEstimate:
+    return FakeEstimate(
+        t=t,
+        ok=True,
+        lost=False,
+        xy=np.array([0.6, 0.1]),
+        d=np.array([0.2, 0.0]),
+        polar=np.array([math.hypot(0.6, 0.1), math.atan2(0.1, 0.6)]),
+        n_tracks=120,
+        n_groups=2,
+        timings={"track": 0.002, "segment": 0.001},
+    )
+
+
+def scenario() -> Scenario:
+    return load_scenario("paper-line")
+
+
+CAM = CameraModel.for_image(1.0, 64, 48, 0.5)
+
+
+def frame(robot: str = "follower1", seq: int = 0, encoding: str = "mono8", **kw: Any) -> bytes:
+    cam = kw.pop("camera", CAM)
+    common = dict(
+        robot=robot,
+        seq=seq,
+        t=seq * 0.05,
+        xi=cam.xi,
+        focal_px=cam.focal_px,
+        cx=cam.cx,
+        cy=cam.cy,
+        mount_height=cam.mount_height,
+        encoding=encoding,
+        width=cam.width,
+        height=cam.height,
+    )
+    if encoding == "mono8":
+        msg = CameraFrame(**common, image=np.zeros((cam.height, cam.width), np.uint8))
+    else:
+        n = 10
+        msg = CameraFrame(
+            **common,
+            ids=np.arange(n, dtype=np.int32),
+            uv=np.full((n, 2), 20.0, dtype=np.float32),
+        )
+    return encode(msg)
+
+
+def node(script: Callable[[float], FakeEstimate] = ok_estimate) -> tuple[FollowerNode, Any, Any]:
+    made: dict[str, Any] = {}
+
+    def pf(cam: CameraModel, sc: Scenario, robot: RobotSpec) -> FakePerception:
+        made["camera"] = cam
+        made["perception"] = FakePerception(script)
+        return made["perception"]
+
+    ctl = FakeController()
+    n = FollowerNode(scenario(), "follower1", pf, lambda r, w: ctl)
+    return n, made, ctl
+
+
+# ----------------------------------------------------------------------------------------------
+# leader
+
+
+def test_leader_answers_each_tick_with_the_schedule() -> None:
+    sc = scenario()
+    lead = LeaderNode(sc.robot("leader"))
+    dt = sc.world.dt
+    for tick in range(0, sc.world.steps, 7):
+        t = tick * dt
+        cmd = lead.on_clock(Clock(tick=tick, t=t, dt=dt))
+        assert cmd is not None
+        assert cmd.seq == tick and cmd.robot == "leader"
+        # the paper's schedule, phase by phase
+        want_w = 0.0
+        for t0, w in ((29.0, 1.0), (36.0, 0.0), (55.0, 0.5), (60.0, 0.1)):
+            if t + 1e-9 >= t0:
+                want_w = w
+        assert cmd.v == pytest.approx(0.5)
+        assert cmd.omega == pytest.approx(want_w)
+
+
+def test_leader_ignores_old_ticks_and_stops_on_done() -> None:
+    lead = LeaderNode(scenario().robot("leader"))
+    assert lead.on_clock(Clock(tick=5, t=0.25, dt=0.05)) is not None
+    assert lead.on_clock(Clock(tick=5, t=0.25, dt=0.05)) is None
+    assert lead.on_clock(Clock(tick=3, t=0.15, dt=0.05)) is None
+    assert lead.stats.ignored == 2
+    assert lead.on_clock(Clock(tick=6, t=0.3, dt=0.05, state="done")) is None
+    assert lead.done
+
+
+@given(st.binary(max_size=200))
+def test_leader_drops_garbage(data: bytes) -> None:
+    lead = LeaderNode(scenario().robot("leader"))
+    assert lead.on_payload(data) is None
+    assert lead.stats.malformed == 1
+
+
+def test_leader_refuses_a_follower() -> None:
+    with pytest.raises(LeaderError):
+        LeaderNode(scenario().robot("follower1"))
+
+
+# ----------------------------------------------------------------------------------------------
+# follower
+
+
+def test_follower_command_answers_the_frame() -> None:
+    n, made, ctl = node()
+    out = n.on_payload(frame(seq=4))
+    assert out is not None
+    assert made["camera"] == CAM  # the camera model comes from the frame's calibration
+    assert made["perception"].calls == ["image"]
+    assert (out.cmd.robot, out.cmd.seq) == ("follower1", 4)
+    assert (out.cmd.v, out.cmd.omega) == (pytest.approx(0.6), pytest.approx(0.1))
+    assert not out.stopped
+    # telemetry round-trips through the wire and carries the timings
+    est = decode_estimate(encode(out.estimate))
+    assert est.ok and not est.lost and est.seq == 4
+    assert est.n_tracks == 120 and est.n_groups == 2
+    for key in ("track", "segment", "decode", "perception", "control", "latency"):
+        assert key in est.timings and est.timings[key] >= 0.0
+    assert decode_cmd_vel(encode(out.cmd)).seq == 4
+    # dt passed to the controller: the world's step for the first frame, then frame spacing
+    n.on_payload(frame(seq=6))
+    assert ctl.calls[0][2] == pytest.approx(0.05)
+    assert ctl.calls[1][2] == pytest.approx(0.1)
+
+
+def test_follower_features_go_to_process_features() -> None:
+    n, made, _ = node()
+    assert n.on_payload(frame(encoding="features")) is not None
+    assert made["perception"].calls == ["features"]
+
+
+def test_lost_leader_gives_a_stop_and_resets_the_controller() -> None:
+    def lost(t: float) -> FakeEstimate:
+        return FakeEstimate(t, ok=False, lost=True, xy=np.full(2, np.nan), d=np.full(2, np.nan))
+
+    n, _, ctl = node(lost)
+    out = n.on_payload(frame(seq=1))
+    assert out is not None
+    assert (out.cmd.v, out.cmd.omega) == (0.0, 0.0) and out.stopped
+    assert ctl.resets == 1 and not ctl.calls
+    est = decode_estimate(encode(out.estimate))  # NaNs never reach the wire
+    assert est.lost and est.xy == (0.0, 0.0)
+
+
+def test_not_ok_or_non_finite_estimate_gives_a_stop() -> None:
+    def coasting(t: float) -> FakeEstimate:
+        return FakeEstimate(t, ok=False, lost=False, xy=np.array([0.5, 0.0]), d=np.zeros(2))
+
+    n, _, ctl = node(coasting)
+    out = n.on_payload(frame(seq=1))
+    assert out is not None and out.stopped and not ctl.calls
+
+    def bad(t: float) -> FakeEstimate:
+        return FakeEstimate(t, ok=True, lost=False, xy=np.array([np.inf, 0.0]), d=np.zeros(2))
+
+    n, _, ctl = node(bad)
+    out = n.on_payload(frame(seq=1))
+    assert out is not None and out.stopped and not ctl.calls
+
+
+def test_follower_drops_other_robots_old_frames_and_camera_changes() -> None:
+    n, _, _ = node()
+    assert n.on_payload(frame(robot="follower2", seq=1)) is None
+    assert n.on_payload(frame(seq=3)) is not None
+    assert n.on_payload(frame(seq=3)) is None
+    assert n.on_payload(frame(seq=2)) is None
+    other = CameraModel.for_image(0.8, 64, 48, 0.5)
+    assert n.on_payload(frame(seq=4, camera=other)) is None
+    assert n.stats.ignored == 3 and n.stats.malformed == 1
+    assert n.stats.extra["frames"] == 1
+
+
+@given(st.binary(max_size=300))
+def test_follower_drops_garbage_and_never_moves(data: bytes) -> None:
+    n, made, ctl = node()
+    assert n.on_payload(data) is None
+    assert n.stats.malformed == 1 and not ctl.calls and "perception" not in made
+
+
+def test_follower_refuses_a_leader() -> None:
+    with pytest.raises(FollowerError):
+        FollowerNode(scenario(), "leader", lambda *a: FakePerception(ok_estimate))
+
+
+@given(st.sampled_from(["follower1", "follower2", "f", "x9"]), st.sampled_from(["a", "w2"]))
+def test_follower_keys_name_only_itself_and_the_clock(name: str, world: str) -> None:
+    keys = Keys(world)
+    fk = FollowerKeys.of(keys, name)
+    touched = [fk.camera, fk.clock, fk.cmd_vel, fk.estimate, fk.alive]
+    assert keys.truth not in touched
+    for k in touched:
+        assert k.startswith(keys.prefix + "/")
+        robot = Keys.robot_of(k)
+        assert robot in (None, name)
+        assert "*" not in k
+    assert fk.camera == keys.camera(name)
+
+
+def test_leader_keys_are_the_clock_and_its_own() -> None:
+    keys = Keys("w")
+    lk = LeaderKeys.of(keys, "leader")
+    assert (lk.clock, lk.cmd_vel, lk.alive) == (
+        keys.clock,
+        keys.cmd_vel("leader"),
+        keys.alive("leader"),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# the mailbox
+
+
+def test_latest_keeps_only_the_newest() -> None:
+    box: Latest[int] = Latest()
+    for i in range(5):
+        box.put(i)
+    got = box.take(0.0)
+    assert got is not None and got[0] == 4
+    assert box.overwritten == 4 and box.received == 5
+    t0 = time.monotonic()
+    assert box.take(0.05) is None
+    assert 0.04 <= time.monotonic() - t0 < 1.0
+
+
+def test_latest_close_wakes_a_waiter() -> None:
+    box: Latest[int] = Latest()
+    out: list[Any] = []
+    th = threading.Thread(target=lambda: out.append(box.take(10.0)))
+    th.start()
+    time.sleep(0.05)
+    box.close()
+    th.join(2.0)
+    assert not th.is_alive() and out == [None]
+
+
+# ----------------------------------------------------------------------------------------------
+# run() over an in-memory session
+
+
+class FakeSample:
+    def __init__(self, data: bytes) -> None:
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class FakeEntity:
+    def __init__(self, session: FakeSession, key: str) -> None:
+        self.session = session
+        self.key = key
+        self.undeclared = False
+
+    def put(self, data: bytes) -> None:
+        self.session.published.append((self.key, data))
+
+    def undeclare(self) -> None:
+        self.undeclared = True
+
+
+class FakeSession:
+    """Records every key a node subscribes to or publishes on; delivers samples synchronously."""
+
+    def __init__(self) -> None:
+        self.subs: dict[str, Callable[[Any], None]] = {}
+        self.pubs: dict[str, dict[str, Any]] = {}
+        self.tokens: list[str] = []
+        self.published: list[tuple[str, bytes]] = []
+        self.entities: list[FakeEntity] = []
+
+    def declare_subscriber(self, key: str, cb: Callable[[Any], None]) -> FakeEntity:
+        self.subs[key] = cb
+        e = FakeEntity(self, key)
+        self.entities.append(e)
+        return e
+
+    def declare_publisher(self, key: str, **kw: Any) -> FakeEntity:
+        self.pubs[key] = kw
+        e = FakeEntity(self, key)
+        self.entities.append(e)
+        return e
+
+    def liveliness(self) -> FakeSession:
+        return self
+
+    def declare_token(self, key: str) -> FakeEntity:
+        self.tokens.append(key)
+        e = FakeEntity(self, key)
+        self.entities.append(e)
+        return e
+
+    def deliver(self, key: str, data: bytes) -> None:
+        self.subs[key](FakeSample(data))
+
+    def wait_published(self, n: int, timeout: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout
+        while len(self.published) < n and time.monotonic() < deadline:
+            time.sleep(0.002)
+
+
+def test_follower_run_touches_only_its_keys_and_exits_on_done() -> None:
+    import zenoh
+
+    n, _, _ = node()
+    keys = FollowerKeys.of(Keys("paper-line"), "follower1")
+    sess = FakeSession()
+    stop = threading.Event()
+    result: list[Any] = []
+    th = threading.Thread(
+        target=lambda: result.append(run_follower(sess, n, keys, stop, LoopBounds(poll=0.02)))
+    )
+    th.start()
+    deadline = time.monotonic() + 5.0
+    while len(sess.subs) < 2 and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert set(sess.subs) == {keys.camera, keys.clock}
+    assert set(sess.pubs) == {keys.cmd_vel, keys.estimate}
+    assert sess.tokens == [keys.alive]
+    assert sess.pubs[keys.cmd_vel]["reliability"] == zenoh.Reliability.RELIABLE
+    for seq in range(3):
+        sess.deliver(keys.camera, frame(seq=seq))
+        sess.wait_published(2 * (seq + 1))
+    sess.deliver(keys.camera, b"\x00garbage")
+    sess.deliver(keys.clock, encode(Clock(tick=3, t=0.15, dt=0.05, state="done")))
+    th.join(5.0)
+    assert not th.is_alive()
+    stats = result[0]
+    assert stats.exit_reason == "done" and stats.published == 3
+    cmds = [decode_cmd_vel(d) for k, d in sess.published if k == keys.cmd_vel]
+    assert [c.seq for c in cmds] == [0, 1, 2]
+    assert all(e.undeclared for e in sess.entities)
+
+
+def test_follower_run_stops_on_request_and_on_idle() -> None:
+    n, _, _ = node()
+    keys = FollowerKeys.of(Keys("paper-line"), "follower1")
+    stop = threading.Event()
+    stop.set()
+    assert run_follower(FakeSession(), n, keys, stop).exit_reason == "signal"
+    t0 = time.monotonic()
+    stats = run_follower(
+        FakeSession(), n, keys, threading.Event(), LoopBounds(first_wait=0.1, poll=0.02)
+    )
+    assert stats.exit_reason == "idle" and time.monotonic() - t0 < 2.0
+
+
+def test_leader_run_answers_clock_ticks() -> None:
+    sc = scenario()
+    lead = LeaderNode(sc.robot("leader"))
+    keys = LeaderKeys.of(Keys(sc.world.name), "leader")
+    sess = FakeSession()
+    stop = threading.Event()
+    result: list[Any] = []
+    th = threading.Thread(
+        target=lambda: result.append(run_leader(sess, lead, keys, stop, LoopBounds(poll=0.02)))
+    )
+    th.start()
+    deadline = time.monotonic() + 5.0
+    while not sess.subs and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert set(sess.subs) == {keys.clock} and set(sess.pubs) == {keys.cmd_vel}
+    for tick in (0, 1, 2):
+        sess.deliver(keys.clock, encode(Clock(tick=tick, t=tick * 0.05, dt=0.05)))
+        sess.wait_published(tick + 1)
+    sess.deliver(keys.clock, encode(Clock(tick=3, t=0.15, dt=0.05, state="done")))
+    th.join(5.0)
+    assert not th.is_alive() and result[0].exit_reason == "done"
+    assert [decode_cmd_vel(d).seq for _, d in sess.published] == [0, 1, 2]
