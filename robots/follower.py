@@ -112,7 +112,7 @@ def default_perception(camera: CameraModel, scenario: Scenario, robot: RobotSpec
     """The real pipeline (tracking, segmentation, Kalman leader track, feed-forward)."""
     from omniform.perception.pipeline import FollowerPerception
 
-    return FollowerPerception(camera, scenario.world, robot)
+    return FollowerPerception.from_scenario(scenario, robot.name, camera=camera)
 
 
 def default_controller(robot: RobotSpec, world: WorldSpec) -> Controller:

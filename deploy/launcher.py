@@ -1,0 +1,492 @@
+"""``omniform run SCENARIO [--out DIR]``: the whole experiment, one OS process per part.
+
+1. a Zenoh router (``omniform router``) on a free loopback port;
+2. one process per robot (``omniform robot leader|follower NAME SCENARIO --connect ...``), every
+   one a client of the router, each in its own process group; the launcher waits (bounded) until
+   every robot's liveliness token is up, so tick 0 already has every robot listening;
+3. the world (``omniform world SCENARIO --connect ... --out DIR/trajectory.csv``).
+
+While the run goes the launcher shows sim time against the duration and the live formation error
+of every follower, computed from the world's ``truth`` (the launcher may read the ground truth; the
+robots never do), and collects the followers' ``estimate`` telemetry. When the world is done, on
+Ctrl-C / SIGTERM, on a wall-clock timeout or on any exception, everything is stopped (SIGINT, then
+SIGTERM/SIGKILL after bounded waits) and reaped. Then DIR gets ``trajectory.csv``,
+``metrics.json`` (formation metrics computed from the trajectory file by ``deploy.metrics``, not
+from what the processes claim), ``telemetry.json``, the PNG plots and ``logs/<name>.log``, and a
+short summary is printed. The exit status is non-zero when a robot process died, a collision
+happened, the world failed, or the run was interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+import numpy as np
+
+from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
+from omniform.deploy.scenario import Scenario, ScenarioError, load_scenario
+from omniform.deploy.supervisor import Child, Supervisor, omniform_argv
+from omniform.perception.camera import ground_distance_for_radius
+
+__all__ = ["LaunchError", "RunResult", "configure", "launch", "run_cli"]
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class LaunchError(RuntimeError):
+    """A part of the run could not be started (router, robots, world)."""
+
+
+class Interrupted(Exception):  # noqa: N818 - raised by SIGTERM like KeyboardInterrupt by SIGINT
+    """SIGTERM received by the launcher."""
+
+
+# ----------------------------------------------------------------------------------------------
+# live monitor: truth (for the progress line), telemetry, liveliness
+
+
+@dataclass
+class FollowerTelemetry:
+    """What one follower reported about itself (kept for the report; never used for metrics of
+    the formation, which come from the trajectory file)."""
+
+    frames: int = 0
+    ok: int = 0
+    lost: int = 0
+    perception_s: list[float] = field(default_factory=list)
+    latency_s: list[float] = field(default_factory=list)
+    stage_s: dict[str, list[float]] = field(default_factory=dict)
+    n_tracks: list[int] = field(default_factory=list)
+    n_groups: list[int] = field(default_factory=list)
+    last_seq: int = -1
+
+
+class Monitor:
+    """The launcher's own subscriptions (callbacks on zenoh threads; data under a lock)."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.lock = threading.Lock()
+        self.alive: set[str] = set()
+        self.ever_alive: set[str] = set()
+        self.tick = -1
+        self.t = 0.0
+        self.poses: dict[str, tuple[float, float, float]] = {}
+        self.collisions: set[tuple[str, str]] = set()
+        self.exits: set[str] = set()
+        self.telemetry: dict[str, FollowerTelemetry] = {
+            r.name: FollowerTelemetry() for r in scenario.followers
+        }
+        self.malformed = 0
+        self._entities: list[Any] = []
+
+    def attach(self, session: Any, keys: Keys) -> None:
+        from omniform.robots.runtime import payload_bytes
+
+        def on_truth(sample: Any) -> None:
+            from omniform.wire import WireError, decode_truth
+
+            try:
+                msg = decode_truth(payload_bytes(sample))
+            except WireError:
+                with self.lock:
+                    self.malformed += 1
+                return
+            with self.lock:
+                if msg.tick < self.tick:
+                    return
+                self.tick, self.t = msg.tick, msg.t
+                self.poses = {
+                    n: (float(p[0]), float(p[1]), float(p[2]))
+                    for n, p in zip(msg.robots, msg.poses, strict=True)
+                }
+                self.collisions.update(tuple(sorted(p)) for p in msg.collisions)  # type: ignore[misc]
+                self.exits.update(msg.exits)
+
+        def on_estimate(sample: Any) -> None:
+            from omniform.wire import WireError, decode_estimate
+
+            try:
+                est = decode_estimate(payload_bytes(sample))
+            except WireError:
+                with self.lock:
+                    self.malformed += 1
+                return
+            with self.lock:
+                tel = self.telemetry.get(est.robot)
+                if tel is None:
+                    return
+                tel.frames += 1
+                tel.ok += int(est.ok)
+                tel.lost += int(est.lost)
+                tel.last_seq = max(tel.last_seq, est.seq)
+                tm = est.timings
+                if "perception" in tm:
+                    tel.perception_s.append(tm["perception"])
+                if "latency" in tm:
+                    tel.latency_s.append(tm["latency"])
+                for k, v in tm.items():
+                    if k not in ("perception", "latency"):
+                        tel.stage_s.setdefault(k, []).append(v)
+                tel.n_tracks.append(est.n_tracks)
+                tel.n_groups.append(est.n_groups)
+
+        def on_alive(sample: Any) -> None:
+            import zenoh
+
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            with self.lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.alive.add(name)
+                    self.ever_alive.add(name)
+                else:
+                    self.alive.discard(name)
+
+        self._entities = [
+            session.declare_subscriber(keys.truth, on_truth),
+            session.declare_subscriber(keys.all_estimates, on_estimate),
+            session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
+        ]
+
+    def detach(self) -> None:
+        for e in self._entities:
+            e.undeclare()
+        self._entities = []
+
+    def formation_errors(self) -> dict[str, tuple[float, float]]:
+        """Per follower: (bearing error deg, distance error fraction) from the latest truth."""
+        w = self.scenario.world
+        with self.lock:
+            poses = dict(self.poses)
+        out: dict[str, tuple[float, float]] = {}
+        for f in self.scenario.followers:
+            if f.name not in poses or f.follows not in poses:
+                continue
+            fx, fy, fth = poses[f.name]
+            lx, ly, _ = poses[str(f.follows)]
+            dx, dy = lx - fx, ly - fy
+            c, s = math.cos(fth), math.sin(fth)
+            rx, ry = c * dx + s * dy, -s * dx + c * dy
+            bearing = math.atan2(ry, rx)
+            e_b = (bearing - f.alpha_d + math.pi) % (2 * math.pi) - math.pi
+            want = float(ground_distance_for_radius(f.r_d, w.xi, w.reference_depth))
+            out[f.name] = (math.degrees(e_b), (math.hypot(dx, dy) - want) / want)
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the run
+
+
+@dataclass
+class RunResult:
+    """What ``launch`` did: where the files are, who died, how it ended."""
+
+    out: Path
+    trajectory: Path
+    status: int = EXIT_OK
+    wall_s: float = 0.0
+    interrupted: bool = False
+    timed_out: bool = False
+    world_rc: int | None = None
+    died: dict[str, int] = field(default_factory=dict)
+    exit_codes: dict[str, int] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    summary: str = ""
+
+
+def _wait_port(port: int, child: Child, timeout: float) -> None:
+    """Until something accepts TCP connections on 127.0.0.1:port (the router is up)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not child.running:
+            raise LaunchError(f"router exited with {child.poll()}:\n{child.log_tail()}")
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise LaunchError(f"router not listening on port {port} after {timeout} s")
+
+
+class Progress:
+    """The progress line: sim time against duration, wall time, live formation errors."""
+
+    def __init__(self, stream: IO[str], duration: float, quiet: bool) -> None:
+        self.stream = stream
+        self.duration = duration
+        self.quiet = quiet
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.last_print = -math.inf
+        self.last_frac = -1.0
+
+    def update(self, t: float, wall: float, errors: dict[str, tuple[float, float]]) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        frac = t / self.duration if self.duration > 0 else 1.0
+        if self.tty:
+            if now - self.last_print < 0.25:
+                return
+        elif frac - self.last_frac < 0.1 and frac < 1.0:
+            return
+        self.last_print, self.last_frac = now, frac
+        rtf = t / wall if wall > 0 else 0.0
+        errs = "  ".join(
+            f"{n}: {eb:+5.1f}deg {100 * ed:+5.1f}%" for n, (eb, ed) in sorted(errors.items())
+        )
+        line = f"t={t:6.1f}/{self.duration:g} s  wall {wall:6.1f} s  x{rtf:4.2f}  {errs}"
+        if self.tty:
+            self.stream.write("\r" + line[:200].ljust(120))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        if self.tty and not self.quiet:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def world_argv(scenario_file: str, endpoint: str, trajectory: Path, stats: Path) -> list[str]:
+    """The world process' command line."""
+    return omniform_argv(
+        "world",
+        scenario_file,
+        "--connect",
+        endpoint,
+        "--out",
+        str(trajectory),
+        "--stats",
+        str(stats),
+    )
+
+
+def robot_argv(role: str, name: str, scenario_file: str, endpoint: str) -> list[str]:
+    return omniform_argv("robot", role, name, scenario_file, "--connect", endpoint)
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    del signum, frame
+    raise Interrupted()
+
+
+def launch(
+    scenario_arg: str | Path,
+    out: str | Path,
+    *,
+    timeout: float | None = None,
+    quiet: bool = False,
+    plots: bool = True,
+    stream: IO[str] | None = None,
+    startup_timeout: float = 90.0,
+) -> RunResult:
+    """Run a scenario end to end (see the module docstring); never leaves a child behind."""
+    sc = load_scenario(scenario_arg)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    traj = out / "trajectory.csv"
+    world_stats = out / "world_stats.json"
+    for stale in (traj, world_stats, out / "metrics.json", out / "telemetry.json"):
+        stale.unlink(missing_ok=True)
+    stream = stream if stream is not None else sys.stdout
+    res = RunResult(out=out, trajectory=traj)
+    wall_budget = timeout if timeout is not None else 20.0 * sc.world.duration + 120.0
+    monitor = Monitor(sc)
+    progress = Progress(stream, sc.world.duration, quiet)
+    keys = Keys(sc.world.name)
+    source = sc.source
+    t_start = time.monotonic()
+    in_main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
+    sup = Supervisor(out / "logs")
+    robots: list[Child] = []
+    world: Child | None = None
+    router: Child | None = None
+    session: Any = None
+    try:
+        import zenoh
+
+        port = free_tcp_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        router = sup.spawn("router", omniform_argv("router", "--listen", endpoint))
+        _wait_port(port, router, 30.0)
+        session = zenoh.open(make_config(BusOptions(mode="client", connect=(endpoint,))))
+        monitor.attach(session, keys)
+        for r in sc.robots:
+            robots.append(sup.spawn(r.name, robot_argv(r.role, r.name, source, endpoint)))
+        names = {r.name for r in sc.robots}
+        deadline = time.monotonic() + startup_timeout
+        while True:
+            with monitor.lock:
+                up = set(monitor.ever_alive)
+            if names <= up:
+                break
+            dead = [c for c in robots if not c.running]
+            if dead:
+                raise LaunchError(
+                    f"robot {dead[0].name} exited with {dead[0].poll()} before the run:\n"
+                    + dead[0].log_tail()
+                )
+            if time.monotonic() > deadline:
+                raise LaunchError(f"robots not up after {startup_timeout} s: {sorted(names - up)}")
+            time.sleep(0.05)
+        world = sup.spawn("world", world_argv(source, endpoint, traj, world_stats))
+        t_world = time.monotonic()
+        while world.running:
+            now = time.monotonic()
+            if now - t_start > wall_budget:
+                res.timed_out = True
+                res.problems.append(f"wall-clock timeout after {wall_budget:g} s")
+                break
+            for c in robots:
+                if not c.running and c.name not in res.died:
+                    res.died[c.name] = int(c.poll() or 0)
+                    res.problems.append(
+                        f"robot {c.name} died at sim t={monitor.t:.2f} s (exit {c.poll()})"
+                    )
+            progress.update(monitor.t, now - t_world, monitor.formation_errors())
+            time.sleep(0.05)
+        res.world_rc = world.poll()
+        progress.update(monitor.t, time.monotonic() - t_world, monitor.formation_errors())
+        progress.done()
+        # the robots leave by themselves when the clock says done; give them a moment
+        deadline = time.monotonic() + 10.0
+        while any(c.running for c in robots) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for c in robots:
+            rc = c.poll()
+            if rc is not None and rc != 0 and c.name not in res.died:
+                res.died[c.name] = rc
+                res.problems.append(f"robot {c.name} exited with {rc}")
+    except (KeyboardInterrupt, Interrupted):
+        res.interrupted = True
+        res.problems.append("interrupted")
+        progress.done()
+    except LaunchError as exc:
+        res.problems.append(str(exc))
+    finally:
+        if session is not None:
+            monitor.detach()
+            session.close()
+        others = [c for c in sup.children if c is not router]
+        res.exit_codes.update(sup.stop(list(reversed(others))))
+        res.exit_codes.update(sup.stop_all())
+        if in_main and old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+    res.wall_s = time.monotonic() - t_start
+    if world is not None and res.world_rc is None:
+        res.world_rc = res.exit_codes.get("world")
+    _finish(sc, res, monitor, plots)
+    if not quiet:
+        stream.write(res.summary + "\n")
+        stream.flush()
+    return res
+
+
+def _finish(sc: Scenario, res: RunResult, monitor: Monitor, plots: bool) -> None:
+    """Metrics from the trajectory file, telemetry, plots, the summary and the exit status."""
+    from omniform.deploy import report
+
+    telemetry = {n: report.telemetry_summary(t) for n, t in monitor.telemetry.items()}
+    (res.out / "telemetry.json").write_text(json.dumps(telemetry, indent=2) + "\n")
+    world_stats = report.read_world_stats(res.out / "world_stats.json")
+    metrics: dict[str, Any] = {}
+    if res.trajectory.is_file():
+        try:
+            metrics = report.assemble(sc, res.trajectory, telemetry, world_stats)
+        except ValueError as exc:
+            res.problems.append(f"metrics: {exc}")
+    else:
+        res.problems.append("no trajectory file was written")
+    run_info = {
+        "wall_s": res.wall_s,
+        "world_exit": res.world_rc,
+        "exit_codes": res.exit_codes,
+        "died": res.died,
+        "interrupted": res.interrupted,
+        "timed_out": res.timed_out,
+        "problems": res.problems,
+    }
+    metrics["run"] = run_info
+    if plots and res.trajectory.is_file():
+        try:
+            metrics["plots"] = report.write_plots(sc, res.trajectory, res.out)
+        except (ValueError, OSError) as exc:
+            res.problems.append(f"plots: {exc}")
+    collisions = int(metrics.get("collisions", 0) or 0)
+    if res.world_rc not in (0, None) and not res.interrupted:
+        res.problems.append(f"world exited with {res.world_rc}")
+    failed = bool(res.died) or collisions > 0 or res.timed_out or not res.trajectory.is_file()
+    failed = failed or (res.world_rc not in (0,) and not res.interrupted)
+    failed = failed or any(p.startswith(("robot", "router", "metrics")) for p in res.problems)
+    res.status = EXIT_INTERRUPTED if res.interrupted else (EXIT_FAILED if failed else EXIT_OK)
+    metrics["run"]["status"] = res.status
+    res.metrics = metrics
+    (res.out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2) + "\n")
+    res.summary = report.summary_text(sc, metrics)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+# ----------------------------------------------------------------------------------------------
+# command line
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario file or shipped scenario name")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output directory (default out/<scenario>)"
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="wall-clock limit of the whole run (default 20 x duration + 120 s)",
+    )
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    parser.add_argument("--quiet", "-q", action="store_true", help="no progress, no summary")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    try:
+        sc = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    out = args.out if args.out is not None else Path("out") / sc.world.name
+    if args.timeout is not None and not args.timeout > 0:
+        print("error: --timeout must be > 0", file=sys.stderr)
+        return EXIT_USAGE
+    res = launch(sc.source, out, timeout=args.timeout, quiet=args.quiet, plots=not args.no_plots)
+    for p in res.problems:
+        print(f"omniform run: {p}", file=sys.stderr)
+    return res.status

@@ -1,0 +1,187 @@
+"""The run report: ``metrics.json`` assembled from the trajectory file, the world's stats and the
+followers' telemetry, the plots, and the short summary printed at the end of ``omniform run``.
+
+Where each number comes from (nothing about the formation is taken from a process' own claim):
+
+* formation metrics (time to formation, bearing/distance errors per leader phase, minimum
+  separation, collisions): ``deploy.metrics`` on the trajectory file + the scenario;
+* commands missed per robot: the trajectory file's ``cmd`` column (``missed``/``stale``/``none``
+  rows are ticks where the world applied a stop because no fresh command had arrived);
+* frames processed, perception time, frame -> command latency: the followers' ``estimate``
+  telemetry (``timings.perception``, ``timings.latency``), and the world's stats file when it
+  measured the frame-published -> command-received time itself.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from omniform.deploy.scenario import Scenario
+
+__all__ = [
+    "assemble",
+    "percentiles",
+    "read_world_stats",
+    "summary_text",
+    "telemetry_summary",
+    "write_plots",
+]
+
+
+def percentiles(values: Sequence[float]) -> dict[str, float | None]:
+    """``p50``, ``p99``, ``mean``, ``max`` of a sample (None for an empty one), in the sample's
+    unit."""
+    if len(values) == 0:
+        return {"p50": None, "p99": None, "mean": None, "max": None, "n": 0}
+    a = np.asarray(values, dtype=np.float64)
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "mean": float(a.mean()),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def _ms(stats: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: (v * 1e3 if isinstance(v, float) and k != "n" else v) for k, v in stats.items()}
+
+
+def telemetry_summary(tel: Any) -> dict[str, Any]:
+    """A follower's telemetry (``launcher.FollowerTelemetry``) as JSON-ready numbers (ms)."""
+    stages = {k: _ms(percentiles(v)) for k, v in sorted(tel.stage_s.items())}
+    return {
+        "frames": int(tel.frames),
+        "ok_frames": int(tel.ok),
+        "lost_frames": int(tel.lost),
+        "perception_ms": _ms(percentiles(tel.perception_s)),
+        "frame_to_command_ms": _ms(percentiles(tel.latency_s)),
+        "stages_ms": stages,
+        "n_tracks_median": float(np.median(tel.n_tracks)) if tel.n_tracks else None,
+        "n_groups_median": float(np.median(tel.n_groups)) if tel.n_groups else None,
+    }
+
+
+def read_world_stats(path: Path) -> dict[str, Any]:
+    """The world's stats file (JSON), or ``{}`` if it wrote none or it cannot be parsed."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _command_sources(sc: Scenario, trajectory: Path) -> dict[str, dict[str, int]]:
+    from omniform.world_sim.trajectory import read_trajectory
+
+    traj = read_trajectory(trajectory)
+    out: dict[str, dict[str, int]] = {}
+    for i, name in enumerate(traj.names):
+        src = traj.sources[i]
+        # the last row of a run is the final pose: no command was asked for it
+        body = src[:-1] if src.shape[0] > 1 else src
+        out[name] = {s: int(np.sum(body == s)) for s in ("ok", "missed", "stale", "none", "halted")}
+    del sc
+    return out
+
+
+def assemble(
+    sc: Scenario,
+    trajectory: Path,
+    telemetry: Mapping[str, Mapping[str, Any]],
+    world_stats: Mapping[str, Any],
+) -> dict[str, Any]:
+    """``metrics.json``: per follower, the formation metrics from the trajectory file (via
+    ``deploy.metrics``) merged with its telemetry and command counts; plus run-wide numbers."""
+    from omniform.deploy import metrics as fm
+    from omniform.world_sim.trajectory import read_trajectory
+
+    traj = read_trajectory(trajectory)
+    formation = fm.compute_metrics(traj, sc)
+    fdict = fm.metrics_to_dict(formation) if hasattr(fm, "metrics_to_dict") else dict(formation)
+    sources = _command_sources(sc, trajectory)
+    followers: dict[str, Any] = {}
+    per = fdict.get("followers", {}) if isinstance(fdict, dict) else {}
+    for f in sc.followers:
+        entry: dict[str, Any] = dict(per.get(f.name, {}))
+        src = sources.get(f.name, {})
+        entry["commands_missed"] = int(src.get("missed", 0) + src.get("stale", 0))
+        entry["commands"] = src
+        tel = telemetry.get(f.name, {})
+        entry["frames_processed"] = tel.get("frames", 0)
+        entry["perception_ms"] = tel.get("perception_ms")
+        entry["frame_to_command_ms"] = tel.get("frame_to_command_ms")
+        ws = world_stats.get("robots", {}).get(f.name, {}) if world_stats else {}
+        if "latency_ms" in ws:
+            entry["world_frame_to_command_ms"] = ws["latency_ms"]
+        followers[f.name] = entry
+    out: dict[str, Any] = {
+        "scenario": sc.world.name,
+        "source": sc.source,
+        "duration_s": float(traj.t[-1]) if traj.t.size else 0.0,
+        "ticks": int(traj.ticks.size),
+        "dt": sc.world.dt,
+        "encoding": sc.world.encoding,
+    }
+    out.update({k: v for k, v in fdict.items() if k != "followers"})
+    out["followers"] = followers
+    out["leaders"] = {r.name: {"commands": sources.get(r.name, {})} for r in sc.leaders}
+    if world_stats:
+        out["world"] = dict(world_stats)
+    return out
+
+
+def write_plots(sc: Scenario, trajectory: Path, out: Path) -> list[str]:
+    """The PNG plots (``deploy.plots``) of the run; the written paths."""
+    from omniform.deploy import plots
+    from omniform.world_sim.trajectory import read_trajectory
+
+    traj = read_trajectory(trajectory)
+    written = plots.write_plots(traj, sc, out)
+    return [str(p) for p in written]
+
+
+def _fmt(v: Any, unit: str = "", scale: float = 1.0, nd: int = 2) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{float(v) * scale:.{nd}f}{unit}"
+
+
+def summary_text(sc: Scenario, metrics: Mapping[str, Any]) -> str:
+    """A few human-readable lines: per follower time to formation, errors, separation, timing."""
+    lines = [f"== omniform run {sc.world.name}: {len(sc.robots)} robots, {sc.source}"]
+    run = metrics.get("run", {})
+    if "wall_s" in run and metrics.get("duration_s"):
+        rtf = float(metrics["duration_s"]) / max(1e-9, float(run["wall_s"]))
+        lines.append(
+            f"sim {float(metrics['duration_s']):.1f} s in {float(run['wall_s']):.1f} s wall "
+            f"(x{rtf:.2f} real time, startup included)"
+        )
+    for name, f in metrics.get("followers", {}).items():
+        lat = f.get("frame_to_command_ms") or {}
+        per = f.get("perception_ms") or {}
+        lines.append(
+            f"{name}: formation at {_fmt(f.get('time_to_formation'), ' s', nd=1)}, "
+            f"min separation {_fmt(f.get('min_separation'), ' m')}, "
+            f"collisions {f.get('collisions', '-')}, frames {f.get('frames_processed', 0)}, "
+            f"missed {f.get('commands_missed', 0)}, "
+            f"perception p50 {_fmt(per.get('p50'), ' ms', nd=1)}, "
+            f"frame->cmd p50/p99 {_fmt(lat.get('p50'), '', nd=1)}/"
+            f"{_fmt(lat.get('p99'), ' ms', nd=1)}"
+        )
+        for ph in f.get("phases", []) or []:
+            lines.append(
+                f"    phase {ph.get('t_start', 0):5.1f}-{ph.get('t_end', 0):5.1f} s: "
+                f"bearing err mean {_fmt(ph.get('bearing_error_mean_deg'), ' deg')}, "
+                f"distance err mean {_fmt(ph.get('distance_error_mean'), ' %', 100.0, 1)}"
+            )
+    for p in run.get("problems", []):
+        lines.append(f"problem: {p}")
+    lines.append(f"status {run.get('status', '?')}")
+    return "\n".join(lines)

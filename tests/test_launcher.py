@@ -1,0 +1,194 @@
+"""The launcher's process supervision (real child processes, no Zenoh), its live formation error,
+the report helpers, and refusing a bad scenario before anything starts."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from omniform.deploy import launcher, report
+from omniform.deploy.launcher import FollowerTelemetry, Monitor
+from omniform.deploy.scenario import load_scenario
+from omniform.deploy.supervisor import Supervisor, group_exists
+from omniform.perception.camera import ground_distance_for_radius
+from omniform.world_sim.trajectory import TrajectoryRow, TrajectoryWriter
+
+
+def py(code: str) -> list[str]:
+    return [sys.executable, "-c", textwrap.dedent(code)]
+
+
+IGNORE_INT = """
+import signal, time, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+print("ready", flush=True)
+for _ in range(600):
+    time.sleep(0.1)
+"""
+
+IGNORE_ALL = """
+import signal, time
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+print("ready", flush=True)
+for _ in range(600):
+    time.sleep(0.1)
+"""
+
+WITH_GRANDCHILD = """
+import subprocess, sys, time
+# a grandchild in the same process group that outlives its parent unless the group is killed
+subprocess.Popen([sys.executable, "-c", "import time\\nfor _ in range(600): time.sleep(0.1)"])
+print("ready", flush=True)
+for _ in range(600):
+    time.sleep(0.1)
+"""
+
+
+def wait_ready(path: Path, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.is_file() and "ready" in path.read_text():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"{path} never said ready")
+
+
+def test_stop_escalates_and_reaps_every_group(tmp_path: Path) -> None:
+    sup = Supervisor(tmp_path / "logs", int_wait=0.5, term_wait=0.5)
+    polite = sup.spawn("polite", py("import time\nfor _ in range(600): time.sleep(0.1)"))
+    no_int = sup.spawn("no_int", py(IGNORE_INT))
+    stubborn = sup.spawn("stubborn", py(IGNORE_ALL))
+    parent = sup.spawn("parent", py(WITH_GRANDCHILD))
+    for c in (no_int, stubborn, parent):
+        wait_ready(c.log_path)
+    # each child leads its own process group, distinct from ours
+    pgids = {c.name: os.getpgid(c.pid) for c in sup.children}
+    assert all(pgids[c.name] == c.pid for c in sup.children)
+    assert os.getpgid(0) not in pgids.values()
+    t0 = time.monotonic()
+    codes = sup.stop_all()
+    took = time.monotonic() - t0
+    assert took < 0.5 + 0.5 + 5.0  # bounded: INT wait + TERM wait + kill
+    assert codes["polite"] == -signal.SIGINT or codes["polite"] == 1  # KeyboardInterrupt
+    assert codes["no_int"] == -signal.SIGTERM
+    assert codes["stubborn"] == -signal.SIGKILL
+    for c in (polite, no_int, stubborn, parent):
+        assert not c.running
+        assert not group_exists(c.pgid), f"{c.name} left a process behind"
+
+
+def test_exception_inside_the_block_still_reaps(tmp_path: Path) -> None:
+    pgids: list[int] = []
+
+    def body() -> None:
+        with Supervisor(tmp_path, int_wait=0.3, term_wait=0.3) as sup:
+            c = sup.spawn("stubborn", py(IGNORE_ALL))
+            pgids.append(c.pgid)
+            wait_ready(c.log_path)
+            raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        body()
+    assert pgids and not group_exists(pgids[0])
+
+
+def test_child_output_goes_to_its_log(tmp_path: Path) -> None:
+    with Supervisor(tmp_path / "logs") as sup:
+        c = sup.spawn(
+            "talker", py("import sys\nprint('out line')\nprint('err line', file=sys.stderr)")
+        )
+        c.popen.wait(10)
+    text = (tmp_path / "logs" / "talker.log").read_text()
+    assert "out line" in text and "err line" in text
+
+
+def test_bad_scenario_starts_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[world]\nclock = "fast"\n[[robot]]\nname = "l"\nrole = "leader"\n')
+    args = argparse.Namespace(
+        scenario=str(bad), out=tmp_path / "out", timeout=None, no_plots=True, quiet=True
+    )
+    assert launcher.run_cli(args) == launcher.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "world.clock" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_live_formation_error_is_zero_in_formation() -> None:
+    sc = load_scenario("v-formation")
+    mon = Monitor(sc)
+    w = sc.world
+    lead = (3.0, 1.0, 0.4)
+    poses = {"leader": lead}
+    for f in sc.followers:
+        dist = float(ground_distance_for_radius(f.r_d, w.xi, w.reference_depth))
+        # put the follower so that its leader is at (dist, alpha_d) in its own frame
+        th = 0.4
+        bx = dist * math.cos(th + f.alpha_d)
+        by = dist * math.sin(th + f.alpha_d)
+        poses[f.name] = (lead[0] - bx, lead[1] - by, th)
+    mon.poses = poses
+    errs = mon.formation_errors()
+    assert set(errs) == {"left", "right"}
+    for eb, ed in errs.values():
+        assert abs(eb) < 1e-9 and abs(ed) < 1e-9
+    # 10% too far and rotated by 5 degrees: the errors say so, with the right sign
+    f = sc.robot("left")
+    dist = 1.1 * float(ground_distance_for_radius(f.r_d, w.xi, w.reference_depth))
+    th = 0.4 + math.radians(5.0)
+    poses["left"] = (
+        lead[0] - dist * math.cos(0.4 + f.alpha_d),
+        lead[1] - dist * math.sin(0.4 + f.alpha_d),
+        th,
+    )
+    eb, ed = mon.formation_errors()["left"]
+    assert eb == pytest.approx(-5.0, abs=1e-6) and ed == pytest.approx(0.1, abs=1e-9)
+
+
+def test_percentiles_and_telemetry_summary() -> None:
+    rng = np.random.default_rng(3)
+    vals = rng.uniform(0.0, 1.0, 1000)
+    p = report.percentiles(list(vals))
+    assert p["n"] == 1000
+    assert 0.45 < p["p50"] < 0.55 and 0.97 < p["p99"] <= 1.0  # type: ignore[operator]
+    assert report.percentiles([])["p50"] is None
+    tel = FollowerTelemetry(frames=3, ok=2, lost=1, perception_s=[0.004, 0.005, 0.006])
+    tel.latency_s = [0.006, 0.007, 0.008]
+    s = report.telemetry_summary(tel)
+    assert s["frames"] == 3 and s["lost_frames"] == 1
+    assert s["perception_ms"]["p50"] == pytest.approx(5.0)
+    assert s["frame_to_command_ms"]["max"] == pytest.approx(8.0)
+
+
+def test_missed_commands_are_counted_from_the_trajectory(tmp_path: Path) -> None:
+    sc = load_scenario("paper-line")
+    path = tmp_path / "t.csv"
+    with TrajectoryWriter(path, fsync=False) as w:
+        for k in range(10):
+            rows = [
+                TrajectoryRow(
+                    r.name,
+                    r.start[0] + 0.01 * k,
+                    r.start[1],
+                    r.start[2],
+                    0.5,
+                    0.0,
+                    "missed" if (r.name == "follower2" and k in (3, 4, 9)) else "ok",
+                )
+                for r in sc.robots
+            ]
+            w.write_tick(k, k * 0.05, rows)
+    src = report._command_sources(sc, path)
+    # tick 9 is the last pose: no command is asked for it, so only 2 misses count
+    assert src["follower2"]["missed"] == 2 and src["follower1"]["missed"] == 0
+    assert src["leader"]["ok"] == 9
