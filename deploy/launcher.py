@@ -263,18 +263,10 @@ class Progress:
             self.stream.flush()
 
 
-def world_argv(scenario_file: str, endpoint: str, trajectory: Path, stats: Path) -> list[str]:
-    """The world process' command line."""
-    return omniform_argv(
-        "world",
-        scenario_file,
-        "--connect",
-        endpoint,
-        "--out",
-        str(trajectory),
-        "--stats",
-        str(stats),
-    )
+def world_argv(scenario_file: str, endpoint: str, out: Path) -> list[str]:
+    """The world process' command line (it writes ``out/trajectory.csv`` and
+    ``out/world_stats.json``)."""
+    return omniform_argv("world", scenario_file, "--connect", endpoint, "--out", str(out))
 
 
 def robot_argv(role: str, name: str, scenario_file: str, endpoint: str) -> list[str]:
@@ -346,7 +338,7 @@ def launch(
             if time.monotonic() > deadline:
                 raise LaunchError(f"robots not up after {startup_timeout} s: {sorted(names - up)}")
             time.sleep(0.05)
-        world = sup.spawn("world", world_argv(source, endpoint, traj, world_stats))
+        world = sup.spawn("world", world_argv(source, endpoint, out))
         t_world = time.monotonic()
         while world.running:
             now = time.monotonic()
@@ -410,7 +402,7 @@ def _finish(sc: Scenario, res: RunResult, monitor: Monitor, plots: bool) -> None
     if res.trajectory.is_file():
         try:
             metrics = report.assemble(sc, res.trajectory, telemetry, world_stats)
-        except ValueError as exc:
+        except (ValueError, ImportError) as exc:
             res.problems.append(f"metrics: {exc}")
     else:
         res.problems.append("no trajectory file was written")
@@ -427,7 +419,7 @@ def _finish(sc: Scenario, res: RunResult, monitor: Monitor, plots: bool) -> None
     if plots and res.trajectory.is_file():
         try:
             metrics["plots"] = report.write_plots(sc, res.trajectory, res.out)
-        except (ValueError, OSError) as exc:
+        except (ValueError, OSError, ImportError) as exc:
             res.problems.append(f"plots: {exc}")
     collisions = int(metrics.get("collisions", 0) or 0)
     if res.world_rc not in (0, None) and not res.interrupted:

@@ -103,11 +103,10 @@ def assemble(
     from omniform.world_sim.trajectory import read_trajectory
 
     traj = read_trajectory(trajectory)
-    formation = fm.compute_metrics(traj, sc)
-    fdict = fm.metrics_to_dict(formation) if hasattr(fm, "metrics_to_dict") else dict(formation)
+    fdict = fm.compute_metrics(traj, sc)
     sources = _command_sources(sc, trajectory)
     followers: dict[str, Any] = {}
-    per = fdict.get("followers", {}) if isinstance(fdict, dict) else {}
+    per = fdict.get("followers", {})
     for f in sc.followers:
         entry: dict[str, Any] = dict(per.get(f.name, {}))
         src = sources.get(f.name, {})

@@ -238,14 +238,20 @@ class FollowerNode:
         self.last_t = frame.t
 
         t_p = time.perf_counter()
-        if frame.encoding == "mono8":
-            est = perception.process_image(frame.image, frame.t)
-        else:
-            est = perception.process_features(frame.ids, frame.uv, frame.t)
+        try:
+            if frame.encoding == "mono8":
+                est = perception.process_image(frame.image, frame.t)
+            else:
+                est = perception.process_features(frame.ids, frame.uv, frame.t)
+        except ValueError as exc:  # PerceptionError: a frame it cannot use -> a stop, counted
+            self.stats.extra["rejected"] = self.stats.extra.get("rejected", 0) + 1
+            if self.stats.extra["rejected"] == 1:
+                log.warning("%s: perception rejected frame %d: %s", self.name, frame.seq, exc)
+            est = None
         perception_s = time.perf_counter() - t_p
 
         t_c = time.perf_counter()
-        lost = bool(getattr(est, "lost", True))
+        lost = bool(getattr(est, "lost", False))
         ok = bool(getattr(est, "ok", False)) and not lost
         xy = np.asarray(getattr(est, "xy", (math.nan, math.nan)), dtype=np.float64)
         d = np.asarray(getattr(est, "d", (math.nan, math.nan)), dtype=np.float64)

@@ -192,3 +192,31 @@ def test_missed_commands_are_counted_from_the_trajectory(tmp_path: Path) -> None
     # tick 9 is the last pose: no command is asked for it, so only 2 misses count
     assert src["follower2"]["missed"] == 2 and src["follower1"]["missed"] == 0
     assert src["leader"]["ok"] == 9
+
+
+@pytest.mark.parametrize("name", ["v-formation", "five-followers"])
+def test_shipped_scenarios_are_held_by_the_baseline(name: str, tmp_path: Path) -> None:
+    from omniform.deploy.metrics import compute_metrics
+    from omniform.deploy.scenario import builtin_scenarios
+    from omniform.world_sim.baseline import run_baseline
+    from omniform.world_sim.trajectory import read_trajectory
+
+    assert name in builtin_scenarios()
+    sc = load_scenario(name)
+    if name == "v-formation":
+        assert all(abs(f.alpha_d) > math.radians(10) for f in sc.followers)
+    else:
+        assert len(sc.followers) >= 5
+    res = run_baseline(sc, tmp_path)
+    m = compute_metrics(read_trajectory(res.trajectory), sc)
+    # perfect perception: formation (5 deg, 10 %) within 10 s, no body ever touches another
+    assert m["time_to_formation"] is not None and m["time_to_formation"] < 10.0
+    assert m["collisions"] == 0 and m["min_separation"] > 2 * sc.world.robot_radius
+    for f in m["followers"].values():
+        # the straight phases after formation: the goal the vision pipeline is held to (1 deg, 3 %)
+        s = f["straight_after_formation"]
+        assert s["duration_s"] > 20.0
+        assert s["bearing_error_mean_deg"] < 1.0 and s["distance_error_mean"] < 0.03
+        # the turn is held too (the integral term removes the steady distance error)
+        for ph in f["phases"]:
+            assert ph["in_formation_fraction"] > 0.9
