@@ -22,6 +22,18 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
         "omniform.world_sim.baseline",
         "perfect-perception closed loop of a scenario (no images): trajectory, metrics, plot",
     ),
+    ("router", "omniform.router", "a Zenoh router on explicit endpoints (until SIGINT/SIGTERM)"),
+    (
+        "world",
+        "omniform.world_sim.node",
+        "the world simulator process: camera frames, clock, ground truth, trajectory file",
+    ),
+    ("robot", "omniform.robots.cli", "one robot (leader or follower) as its own process"),
+    (
+        "run",
+        "omniform.deploy.launcher",
+        "run a scenario end to end: router, world, one process per robot; report and plots",
+    ),
 )
 
 

@@ -1,0 +1,377 @@
+"""The world node over real Zenoh sessions in one process (fast): lockstep, missed and malformed
+commands, liveliness, the realtime watchdog, stop requests. Real processes: test_world_process."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scripted_robot import ScriptedRobot
+
+from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
+from omniform.deploy.scenario import Scenario, load_scenario
+from omniform.world_sim.node import STATS_FILE, TRAJECTORY_FILE, WorldStats, run
+from omniform.world_sim.trajectory import Trajectory, read_trajectory
+
+zenoh = pytest.importorskip("zenoh")  # installed: a hard dependency; this only defers the import
+
+
+def write_scenario(
+    path: Path,
+    name: str,
+    *,
+    duration: float = 1.0,
+    dt: float = 0.05,
+    encoding: str = "features",
+    followers: int = 1,
+    clock: str = "lockstep",
+    watchdog: float = 0.25,
+    lockstep_timeout: float = 1.0,
+    image: int = 32,
+) -> Path:
+    """A small scenario: a leader at the origin, followers behind it."""
+    lines = [
+        "[world]",
+        f'name = "{name}"',
+        "arena = [-20.0, 20.0, -20.0, 20.0]",
+        f"image_size = [{image}, {image}]",
+        f"dt = {dt}",
+        f"duration = {duration}",
+        f'clock = "{clock}"',
+        f'encoding = "{encoding}"',
+        f"watchdog = {watchdog}",
+        f"lockstep_timeout = {lockstep_timeout}",
+        "seed = 3",
+        "",
+        "[[robot]]",
+        'name = "leader"',
+        'role = "leader"',
+        "start = [0.0, 0.0, 0.0]",
+        "schedule = [[0.0, 0.5, 0.0]]",
+    ]
+    for i in range(followers):
+        lines += [
+            "",
+            "[[robot]]",
+            f'name = "f{i + 1}"',
+            'role = "follower"',
+            f"start = [{-1.0 * (i + 1)}, {0.5 * (i + 1)}, 0.0]",
+            f'follows = "{"leader" if i == 0 else f"f{i}"}"',
+        ]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def arc(start: tuple[float, float, float], v: float, omega: float, t: float) -> np.ndarray:
+    """Closed-form unicycle pose after ``t`` s of constant ``(v, omega)`` (start theta in rad)."""
+    x, y, th = start
+    if abs(omega) < 1e-12:
+        return np.array([x + v * t * math.cos(th), y + v * t * math.sin(th), th])
+    return np.array(
+        [
+            x + v / omega * (math.sin(th + omega * t) - math.sin(th)),
+            y - v / omega * (math.cos(th + omega * t) - math.cos(th)),
+            math.atan2(math.sin(th + omega * t), math.cos(th + omega * t)),
+        ]
+    )
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[Any, Any]]:
+    """Two peer sessions on loopback: ``world`` listens, ``robots`` connects to it."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    world = zenoh.open(make_config(BusOptions(mode="peer", listen=(ep,))))
+    robots = zenoh.open(make_config(BusOptions(mode="peer", connect=(ep,))))
+    try:
+        yield world, robots
+    finally:
+        robots.close()
+        world.close()
+
+
+class WorldThread:
+    """``run(...)`` in a background thread; ``join`` returns its stats (bounded wait)."""
+
+    def __init__(self, session: Any, scenario: Scenario, out: Path, **kw: Any) -> None:
+        self.stop = threading.Event()
+        self.result: list[WorldStats] = []
+        self.error: list[BaseException] = []
+        self.keys = Keys(scenario.world.name)
+
+        def target() -> None:
+            try:
+                self.result.append(run(session, scenario, out, self.keys, stop=self.stop, **kw))
+            except BaseException as exc:
+                self.error.append(exc)
+
+        self.thread = threading.Thread(target=target, daemon=True)
+        self.thread.start()
+
+    def join(self, timeout: float = 60.0) -> WorldStats:
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            self.stop.set()
+            self.thread.join(10.0)
+            pytest.fail("the world did not finish in time")
+        if self.error:
+            raise self.error[0]
+        return self.result[0]
+
+
+def unique(prefix: str) -> str:
+    return f"{prefix}-{uuid.uuid4().hex[:8]}"
+
+
+def scenario_in(tmp_path: Path, **kw: Any) -> Scenario:
+    return load_scenario(write_scenario(tmp_path / "s.toml", unique("node"), **kw))
+
+
+def test_lockstep_commands_move_robots_along_exact_arcs(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=1.0)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.4, 0.3)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.3, -0.5)
+    try:
+        stats = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0).join()
+        # the final clock (state done) reaches the robots shortly after run() returns
+        got_done = leader.done.wait(5.0) and f1.done.wait(5.0)
+    finally:
+        leader.close()
+        f1.close()
+    assert got_done
+    K = sc.world.steps
+    assert stats.ticks == K
+    assert stats.exit_reason == "done"
+    assert stats.missing_at_start == []
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    assert tr.names == ("leader", "f1")
+    np.testing.assert_array_equal(tr.ticks, np.arange(K + 1))
+    assert (tr.sources[:, :K] == "ok").all()
+    for name, (v, om) in {"leader": (0.4, 0.3), "f1": (0.3, -0.5)}.items():
+        start = sc.robot(name).start
+        for k in (1, K // 2, K):
+            # the file holds 6 decimals
+            np.testing.assert_allclose(
+                tr.pose(name)[k], arc(start, v, om, k * sc.world.dt), atol=2e-6
+            )
+        np.testing.assert_allclose(tr.commands[tr.index(name), :K], [[v, om]] * K, atol=1e-6)
+    # frames: only followers get them, each only its own, one per tick
+    assert leader.report.frames == 0
+    assert f1.report.frames == K
+    assert f1.report.frame_robots == ["f1"]
+    assert f1.report.foreign_frames == 0
+    assert leader.report.wildcard_keys == {"f1": ["f1"]}
+    assert f1.report.frame_encodings == ["features"]
+    saved = json.loads((tmp_path / "out" / STATS_FILE).read_text())
+    assert saved["ticks"] == K
+    assert saved["robots"]["f1"]["ok"] == K
+    assert saved["robots"]["leader"]["missed"] == 0
+
+
+def test_lockstep_robot_that_stops_answering_is_stopped_and_counted(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=0.5, lockstep_timeout=0.1)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.0)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.5, 0.0, stop_after=4)
+    try:
+        stats = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0).join()
+    finally:
+        leader.close()
+        f1.close()
+    K = sc.world.steps
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    f = tr.index("f1")
+    assert tr.sources[f, :4].tolist() == ["ok"] * 4
+    assert (tr.sources[f, 4:K] == "missed").all()
+    np.testing.assert_array_equal(tr.commands[f, 4:], 0.0)
+    # it moved 4 steps, then stood still
+    x4 = sc.robot("f1").start[0] + 0.5 * 4 * sc.world.dt
+    np.testing.assert_allclose(tr.poses[f, 4:, 0], x4, atol=2e-6)
+    assert stats.robots["f1"].missed == K - 4
+    assert stats.robots["leader"].missed == 0
+    assert (tr.sources[tr.index("leader"), :K] == "ok").all()
+
+
+def test_malformed_commands_are_counted_and_never_move_the_robot(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=0.25, lockstep_timeout=0.2)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.0)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.0, 0.0, malformed=True)
+    rs.put(keys.cmd_vel("ghost"), b"\x00")  # a robot that is not in the scenario
+    try:
+        stats = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0).join()
+    finally:
+        leader.close()
+        f1.close()
+    K = sc.world.steps
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    f = tr.index("f1")
+    np.testing.assert_array_equal(tr.poses[f], np.broadcast_to(sc.robot("f1").start, (K + 1, 3)))
+    np.testing.assert_array_equal(tr.commands[f], 0.0)
+    assert (tr.sources[f, :K] == "missed").all()
+    per_tick = f1.report.malformed_sent // max(1, f1.report.sent)
+    assert per_tick == 10
+    # everything sent while the world listened was counted (the last tick's may come late)
+    assert per_tick * (K - 1) <= stats.robots["f1"].malformed <= f1.report.malformed_sent
+    assert stats.robots["leader"].malformed == 0
+    assert (tr.sources[tr.index("leader"), :K] == "ok").all()
+
+
+def test_robot_without_liveliness_is_not_waited_for(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=0.5, lockstep_timeout=5.0)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.0)
+    t0 = time.monotonic()
+    try:
+        stats = WorldThread(ws, sc, tmp_path / "out", startup_timeout=0.5).join()
+    finally:
+        leader.close()
+    elapsed = time.monotonic() - t0
+    K = sc.world.steps
+    assert stats.missing_at_start == ["f1"]
+    # no 5 s lockstep wait per tick for a robot that is not there
+    assert elapsed < 0.5 + 5.0
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    assert (tr.sources[tr.index("f1"), :K] == "none").all()
+    assert (tr.sources[tr.index("leader"), :K] == "ok").all()
+    assert stats.robots["f1"].none == K
+
+
+def test_robot_whose_token_goes_away_is_stopped_without_waiting(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=2.0, lockstep_timeout=5.0)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.0)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.5, 0.0, stop_after=3)
+    wt = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0)
+    try:
+        deadline = time.monotonic() + 20
+        while f1.report.last_seq < 4 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        t_gone = time.monotonic()
+        f1.close()  # its token disappears while the world waits for its answer
+        stats = wt.join()
+    finally:
+        leader.close()
+    K = sc.world.steps
+    assert time.monotonic() - t_gone < 5.0  # the world did not sit out its lockstep timeout
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    f = tr.index("f1")
+    assert (tr.sources[f, 3:K] == "missed").all()
+    assert stats.robots["f1"].missed == K - 3
+    np.testing.assert_array_equal(tr.commands[f, 3:], 0.0)
+
+
+def test_realtime_watchdog_stops_a_robot_whose_commands_stop(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    dt, wd = 0.02, 0.1
+    sc = scenario_in(tmp_path, duration=1.0, dt=dt, clock="realtime", watchdog=wd)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.0, stop_after=15)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.2, 0.0)
+    try:
+        stats = WorldThread(ws, sc, tmp_path / "out", clock="realtime", startup_timeout=10.0).join()
+    finally:
+        leader.close()
+        f1.close()
+    K = sc.world.steps
+    assert stats.ticks == K
+    # it ran on the wall clock
+    assert 0.5 < stats.real_time_factor < 1.2
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    src = tr.sources[tr.index("leader"), :K].tolist()
+    last_ok = max(i for i, s in enumerate(src) if s == "ok")
+    first_stale = src.index("stale")
+    assert first_stale > last_ok
+    # the watchdog fires wd after the last command, give or take a tick and the loop's jitter
+    assert (first_stale - last_ok) * dt <= wd + 3 * dt
+    assert set(src[first_stale:]) == {"stale"}
+    lead = tr.index("leader")
+    np.testing.assert_array_equal(tr.commands[lead, first_stale:], 0.0)
+    held = tr.poses[lead, first_stale:]
+    np.testing.assert_array_equal(held, np.broadcast_to(held[0], held.shape))
+    assert stats.robots["leader"].stale == K - first_stale
+    assert src.count("ok") <= 15 + 1 + int(wd / dt)  # its 15 commands, each held at most wd
+    # the follower kept answering: never stale after its first command
+    fsrc = tr.sources[tr.index("f1"), :K].tolist()
+    assert "stale" not in fsrc[fsrc.index("ok") :]
+
+
+def test_two_lockstep_runs_give_identical_files(sessions: tuple[Any, Any], tmp_path: Path) -> None:
+    ws, rs = sessions
+    outs = []
+    for run_i in range(2):
+        sc = load_scenario(write_scenario(tmp_path / "s.toml", "det", duration=0.5))
+        keys = Keys(sc.world.name)
+        leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.4)
+        f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.3, -0.2)
+        out = tmp_path / f"out{run_i}"
+        try:
+            WorldThread(ws, sc, out, startup_timeout=10.0).join()
+        finally:
+            leader.close()
+            f1.close()
+        outs.append((out / TRAJECTORY_FILE).read_bytes())
+    assert outs[0] == outs[1]
+    assert outs[0].count(b"\n") == 1 + 2 * (sc.world.steps + 1)
+
+
+def test_stop_request_ends_the_run_with_a_complete_file(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=100.0)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.0)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.5, 0.0)
+    wt = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0)
+    try:
+        deadline = time.monotonic() + 20
+        while f1.report.last_seq < 10 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        wt.stop.set()
+        stats = wt.join()
+        got_done = f1.done.wait(5.0)
+    finally:
+        leader.close()
+        f1.close()
+    assert stats.exit_reason == "signal"
+    assert 10 <= stats.ticks < sc.world.steps
+    tr: Trajectory = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    assert tr.ticks[-1] == stats.ticks  # every tick plus the final poses
+    assert got_done  # the final clock was published
+
+
+def test_bad_arguments_raise(sessions: tuple[Any, Any], tmp_path: Path) -> None:
+    ws, _ = sessions
+    sc = scenario_in(tmp_path)
+    with pytest.raises(ValueError, match="clock"):
+        run(ws, sc, tmp_path, Keys("x"), "sometimes")
+    with pytest.raises(ValueError, match="max_ticks"):
+        run(ws, sc, tmp_path, Keys("x"), max_ticks=-1)
+    with pytest.raises(ValueError, match="watchdog"):
+        run(ws, sc, tmp_path, Keys("x"), watchdog=0.0)

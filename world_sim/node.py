@@ -1,0 +1,675 @@
+"""The world simulator process: ``omniform world SCENARIO --out DIR``.
+
+It stands in for the physical world. Per tick ``k`` (sim time ``t_k = k dt``) it
+
+* publishes :class:`~omniform.wire.Clock` ``(k, t_k)`` on ``sim/clock`` (reliable, high priority)
+  and each **follower's** :class:`~omniform.wire.CameraFrame` ``(seq = k)`` on that follower's own
+  ``robot/<name>/camera`` key only (drop congestion control: a late frame is worthless);
+* collects every robot's :class:`~omniform.wire.CmdVel` from ``robot/<name>/cmd_vel`` (validated
+  by the wire decoder; a malformed one, or one whose ``robot`` field is not the robot of its key,
+  is counted, logged once per robot, dropped, and never moves anything);
+* applies the limits, integrates one exact unicycle step (:class:`~omniform.world_sim.world.World`,
+  which also halts robots that collide or leave the arena), appends one row per robot to
+  ``DIR/trajectory.csv`` (flushed and fsynced every tick) and publishes
+  :class:`~omniform.wire.Truth` on ``sim/truth``.
+
+Clocks:
+
+* ``lockstep``: after publishing tick ``k`` the world waits (at most ``lockstep_timeout`` wall
+  seconds) for a ``CmdVel(seq=k)`` from every *live* robot (one whose liveliness token
+  ``alive/<name>`` is present), then steps. A live robot that does not answer in time is stopped
+  for that tick (``missed``); a robot whose token disappears is stopped without waiting. Leaders
+  answer the clock, followers their frame. Deterministic: same scenario, same answers, same file.
+* ``realtime``: the world steps on the wall clock (tick ``k`` at ``start + k dt``) with the latest
+  command of each robot; a command older than the watchdog (``watchdog`` sim seconds, the
+  scenario's by default) is a stop (``stale``).
+
+Before tick 0 it waits (at most ``startup_timeout`` s) for every robot's liveliness token (and for
+each live follower's camera subscription to be matched), then starts anyway with whoever is
+there. After the last tick it writes the final poses (tick ``K``, nothing applied), publishes
+``Clock(state="done")``, writes ``DIR/world_stats.json`` and returns. SIGINT/SIGTERM end the run
+the same way at the next tick boundary (exit code 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from omniform.bus import BusError, Keys, add_bus_arguments, make_config, options_from_args
+from omniform.deploy.scenario import CLOCKS, Scenario, ScenarioError, load_scenario
+from omniform.perception.camera import CameraModel
+from omniform.wire import (
+    CameraFrame,
+    Clock,
+    CmdVel,
+    Truth,
+    WireError,
+    decode_cmd_vel,
+    encode,
+)
+from omniform.world_sim.trajectory import TrajectoryRow, TrajectoryWriter
+from omniform.world_sim.world import World
+
+__all__ = [
+    "FrameSource",
+    "RobotCounters",
+    "WorldStats",
+    "configure",
+    "main",
+    "make_frame_source",
+    "run",
+    "run_cli",
+]
+
+log = logging.getLogger("omniform.world")
+
+TRAJECTORY_FILE = "trajectory.csv"
+STATS_FILE = "world_stats.json"
+
+
+# ----------------------------------------------------------------------------------------------
+# camera frames
+
+
+FrameSource = Callable[[NDArray[np.float64], int, int, float], CameraFrame]
+"""``frame(poses (N, 3), viewer index, tick, t) -> CameraFrame`` of that viewer's camera."""
+
+
+def camera_for(scenario: Scenario) -> CameraModel:
+    """Every robot's camera: the scenario's ``xi``, image size and mount height."""
+    w = scenario.world
+    width, height = (int(s) for s in w.image_size)
+    return CameraModel.for_image(w.xi, width, height, w.mount_height)
+
+
+def _frame(
+    cam: CameraModel,
+    name: str,
+    tick: int,
+    t: float,
+    encoding: str,
+    **arrays: NDArray[Any],
+) -> CameraFrame:
+    return CameraFrame(
+        robot=name,
+        seq=tick,
+        t=t,
+        xi=cam.xi,
+        focal_px=cam.focal_px,
+        cx=cam.cx,
+        cy=cam.cy,
+        mount_height=cam.mount_height,
+        encoding=encoding,
+        width=cam.width,
+        height=cam.height,
+        **arrays,
+    )
+
+
+def make_frame_source(scenario: Scenario, encoding: str | None = None) -> FrameSource:
+    """The frames of the scenario's encoding: ``mono8`` from
+    :class:`omniform.world_sim.render.Renderer`, ``features`` from ``FeatureWorld`` (with the
+    scenario's ``pixel_noise``, one seeded generator per viewer)."""
+    w = scenario.world
+    enc = encoding or w.encoding
+    cam = camera_for(scenario)
+    names = scenario.names
+    if enc == "mono8":
+        from omniform.world_sim.render import Renderer
+
+        renderer = Renderer(cam, w.robot_radius, w.robot_height, w.seed)
+
+        def mono8(poses: NDArray[np.float64], viewer: int, tick: int, t: float) -> CameraFrame:
+            image, _ = renderer.render(poses, viewer, labels=False)
+            return _frame(cam, names[viewer], tick, t, "mono8", image=image)
+
+        return mono8
+    if enc == "features":
+        from omniform.world_sim.features import FeatureWorld
+
+        feature_world = FeatureWorld(cam, w.robot_radius, w.robot_height, len(names), w.seed)
+        rngs = {i: np.random.default_rng([w.seed, i]) for i in range(len(names))}
+
+        def features(poses: NDArray[np.float64], viewer: int, tick: int, t: float) -> CameraFrame:
+            ff = feature_world.observe(poses, viewer, noise_px=w.pixel_noise, rng=rngs[viewer])
+            ids = np.asarray(ff.ids, dtype=np.int32)
+            uv = np.asarray(ff.uv, dtype=np.float32)
+            return _frame(cam, names[viewer], tick, t, "features", ids=ids, uv=uv)
+
+        return features
+    raise ValueError(f"unknown frame encoding {enc!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# statistics
+
+
+@dataclass
+class RobotCounters:
+    """Per-robot counts over a run (one per tick for ``ok`` .. ``halted``)."""
+
+    ok: int = 0
+    missed: int = 0
+    stale: int = 0
+    none: int = 0
+    halted: int = 0
+    malformed: int = 0
+    late: int = 0
+    limited: int = 0
+
+
+@dataclass
+class WorldStats:
+    """What ``DIR/world_stats.json`` holds."""
+
+    scenario: str = ""
+    clock: str = "lockstep"
+    encoding: str = "mono8"
+    dt: float = 0.0
+    ticks: int = 0
+    max_ticks: int = 0
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+    real_time_factor: float = 0.0
+    ticks_per_second: float = 0.0
+    startup_time: float = 0.0
+    missing_at_start: list[str] = field(default_factory=list)
+    exit_reason: str = ""
+    frames_published: int = 0
+    overruns: int = 0
+    malformed_unknown_robot: int = 0
+    robots: dict[str, RobotCounters] = field(default_factory=dict)
+    collisions: list[tuple[int, str, str]] = field(default_factory=list)
+    exits: list[tuple[int, str]] = field(default_factory=list)
+    halted: list[str] = field(default_factory=list)
+    trajectory: str = ""
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2, sort_keys=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# the inbox: commands and liveliness, filled from zenoh callbacks
+
+
+class Inbox:
+    """Thread-safe state the subscriber callbacks fill and the tick loop waits on."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        self.names = names
+        self.cond = threading.Condition()
+        self.alive: set[str] = set()
+        self.ever_alive: set[str] = set()
+        self.waiting_tick = -1
+        self.answers: dict[str, CmdVel] = {}
+        self.latest: dict[str, tuple[CmdVel, float]] = {}
+        self.malformed = dict.fromkeys(names, 0)
+        self.late = dict.fromkeys(names, 0)
+        self.malformed_unknown = 0
+        self._logged: set[str] = set()
+
+    def _log_once(self, who: str, msg: str) -> None:
+        if who not in self._logged:
+            self._logged.add(who)
+            log.warning("%s (further ones from %s are counted, not logged)", msg, who)
+
+    def on_cmd(self, key: str, payload: bytes) -> None:
+        """A ``cmd_vel`` sample: validate, then keep it for the tick it answers."""
+        robot = Keys.robot_of(key)
+        if robot not in self.malformed:
+            with self.cond:
+                self.malformed_unknown += 1
+                self._log_once("?", f"dropping cmd_vel on {key!r}: not a robot of the scenario")
+            return
+        try:
+            cmd = decode_cmd_vel(payload)
+        except WireError as exc:
+            with self.cond:
+                self.malformed[robot] += 1
+                self._log_once(robot, f"dropping malformed cmd_vel of {robot!r}: {exc}")
+            return
+        with self.cond:
+            if cmd.robot != robot:
+                self.malformed[robot] += 1
+                self._log_once(
+                    robot, f"dropping cmd_vel on {robot!r}'s key that names robot {cmd.robot!r}"
+                )
+                return
+            self.latest[robot] = (cmd, time.monotonic())
+            if cmd.seq == self.waiting_tick:
+                self.answers[robot] = cmd
+                self.cond.notify_all()
+            elif cmd.seq < self.waiting_tick:
+                self.late[robot] += 1
+
+    def on_alive(self, key: str, put: bool) -> None:
+        name = str(key).rsplit("/", 1)[-1]
+        with self.cond:
+            if put:
+                self.alive.add(name)
+                self.ever_alive.add(name)
+            else:
+                self.alive.discard(name)
+            self.cond.notify_all()
+
+    def begin_tick(self, tick: int) -> None:
+        with self.cond:
+            self.waiting_tick = tick
+            self.answers = {}
+
+    def wait_answers(
+        self, tick: int, expect: set[str], timeout: float, stop: threading.Event
+    ) -> dict[str, CmdVel]:
+        """Commands for ``tick`` from the robots of ``expect`` that are alive, waiting at most
+        ``timeout`` wall seconds (a robot whose token goes away is not waited for)."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not stop.is_set():
+                pending = (expect & self.alive) - set(self.answers)
+                if not pending:
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    break
+                self.cond.wait(min(left, 0.05))
+            return {n: c for n, c in self.answers.items() if c.seq == tick}
+
+
+# ----------------------------------------------------------------------------------------------
+# the run
+
+
+@contextmanager
+def _declared(items: list[Any]) -> Iterator[None]:
+    try:
+        yield
+    finally:
+        for it in reversed(items):
+            try:
+                it.undeclare()
+            except Exception as exc:  # undeclaring after the session closed is harmless
+                log.debug("undeclare failed: %s", exc)
+
+
+def _row(name: str, pose: NDArray[np.float64], u: NDArray[np.float64], src: str) -> TrajectoryRow:
+    return TrajectoryRow(
+        robot=name,
+        x=float(pose[0]),
+        y=float(pose[1]),
+        theta=float(pose[2]),
+        v=float(u[0]),
+        omega=float(u[1]),
+        cmd=src,
+    )
+
+
+def _matching(pub: Any) -> bool:
+    st = pub.matching_status
+    return bool(getattr(st, "matching", st))
+
+
+def run(
+    session: Any,
+    scenario: Scenario,
+    out_dir: str | Path,
+    keys: Keys,
+    clock: str = "lockstep",
+    *,
+    max_ticks: int | None = None,
+    startup_timeout: float = 30.0,
+    lockstep_timeout: float | None = None,
+    watchdog: float | None = None,
+    frames: FrameSource | None = None,
+    stop: threading.Event | None = None,
+    fsync: bool = True,
+    on_ready: Callable[[], None] | None = None,
+) -> WorldStats:
+    """Run the world of ``scenario`` on an open zenoh ``session`` (see the module docstring).
+
+    Args:
+        session: an open ``zenoh.Session`` (the caller closes it).
+        scenario: robots, world, time step.
+        out_dir: where ``trajectory.csv`` and ``world_stats.json`` go.
+        keys: the key space (usually ``Keys(scenario.world.name)``).
+        clock: ``lockstep`` or ``realtime``.
+        max_ticks: number of steps (default: the scenario's ``duration / dt``).
+        startup_timeout: wall seconds to wait for the robots' liveliness tokens.
+        lockstep_timeout: wall seconds to wait for a tick's commands (default: the scenario's).
+        watchdog: sim seconds after which a command is stale in realtime (default: scenario's).
+        frames: frame source (default :func:`make_frame_source` of the scenario).
+        stop: set it to end the run at the next tick boundary.
+        fsync: fsync the trajectory every tick (SIGKILL loses at most the last tick).
+        on_ready: called once the startup wait is over, just before tick 0.
+    """
+    import zenoh
+
+    if clock not in CLOCKS:
+        raise ValueError(f"clock {clock!r} must be one of {', '.join(CLOCKS)}")
+    w = scenario.world
+    n_ticks = w.steps if max_ticks is None else int(max_ticks)
+    if n_ticks < 0:
+        raise ValueError(f"max_ticks={max_ticks} must be >= 0")
+    lock_to = w.lockstep_timeout if lockstep_timeout is None else float(lockstep_timeout)
+    wd = w.watchdog if watchdog is None else float(watchdog)
+    if not (lock_to > 0 and wd > 0 and startup_timeout >= 0):
+        raise ValueError("lockstep_timeout and watchdog must be > 0, startup_timeout >= 0")
+    stop = stop if stop is not None else threading.Event()
+    frame_of = frames if frames is not None else make_frame_source(scenario)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    world = World(scenario)
+    names = world.names
+    followers = [world.index[r.name] for r in scenario.followers]
+    stats = WorldStats(
+        scenario=scenario.source,
+        clock=clock,
+        encoding=w.encoding,
+        dt=w.dt,
+        max_ticks=n_ticks,
+        robots={n: RobotCounters() for n in names},
+        trajectory=str(out / TRAJECTORY_FILE),
+    )
+    inbox = Inbox(names)
+
+    def on_cmd(sample: Any) -> None:
+        inbox.on_cmd(str(sample.key_expr), bytes(sample.payload.to_bytes()))
+
+    def on_alive(sample: Any) -> None:
+        inbox.on_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    entities: list[Any] = []
+    with _declared(entities):
+        entities.append(session.declare_subscriber(keys.all_cmd_vel, on_cmd))
+        entities.append(
+            session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True)
+        )
+        clock_pub = session.declare_publisher(
+            keys.clock,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=True,
+        )
+        truth_pub = session.declare_publisher(
+            keys.truth,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.DATA_LOW,
+        )
+        cam_pubs = {
+            i: session.declare_publisher(
+                keys.camera(names[i]),
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA,
+            )
+            for i in followers
+        }
+        entities += [clock_pub, truth_pub, *cam_pubs.values()]
+
+        # -- startup: every robot's token, every live follower's camera subscription
+        t_start = time.monotonic()
+        deadline = t_start + startup_timeout
+        while not stop.is_set():
+            with inbox.cond:
+                missing = [n for n in names if n not in inbox.alive]
+            unmatched = [i for i in followers if names[i] not in missing and not _matching(
+                cam_pubs[i]
+            )]  # fmt: skip
+            if (not missing and not unmatched) or time.monotonic() >= deadline:
+                break
+            stop.wait(0.02)
+        stats.startup_time = time.monotonic() - t_start
+        with inbox.cond:
+            stats.missing_at_start = [n for n in names if n not in inbox.alive]
+        if stats.missing_at_start:
+            log.warning(
+                "starting without the liveliness of %s after %.1f s",
+                ", ".join(stats.missing_at_start),
+                stats.startup_time,
+            )
+        if on_ready is not None:
+            on_ready()
+
+        def publish_tick(k: int) -> None:
+            t = k * w.dt
+            clock_pub.put(encode(Clock(tick=k, t=t, dt=w.dt, state="running")))
+            for i in followers:
+                cam_pubs[i].put(encode(frame_of(world.poses, i, k, t)))
+                stats.frames_published += 1
+
+        writer = TrajectoryWriter(out / TRAJECTORY_FILE, fsync=fsync)
+        t0 = time.monotonic()
+        try:
+            k = 0
+            while k < n_ticks and not stop.is_set():
+                requested: dict[str, Any] = {}
+                sources: dict[str, str] = {}
+                if clock == "lockstep":
+                    inbox.begin_tick(k)
+                    publish_tick(k)
+                    expect = {names[i] for i in range(world.n) if not world.halted[i]}
+                    answers = inbox.wait_answers(k, expect, lock_to, stop)
+                    with inbox.cond:
+                        seen = set(inbox.ever_alive)
+                    for n in names:
+                        if n in answers:
+                            requested[n] = (answers[n].v, answers[n].omega)
+                            sources[n] = "ok"
+                        else:
+                            sources[n] = "missed" if n in seen else "none"
+                else:
+                    publish_tick(k)
+                    now = time.monotonic()
+                    with inbox.cond:
+                        latest = dict(inbox.latest)
+                    for n in names:
+                        if n not in latest:
+                            sources[n] = "none"
+                        elif now - latest[n][1] > wd:
+                            sources[n] = "stale"
+                        else:
+                            cmd = latest[n][0]
+                            requested[n] = (cmd.v, cmd.omega)
+                            sources[n] = "ok"
+                if stop.is_set() and clock == "lockstep" and len(requested) < len(names):
+                    break  # interrupted while waiting: do not record a half-answered tick
+                rep = world.tick(requested)
+                rows = []
+                for i, n in enumerate(names):
+                    src = "halted" if rep.halted[i] else sources[n]
+                    c = stats.robots[n]
+                    setattr(c, src, getattr(c, src) + 1)
+                    c.limited += int(rep.limited[i])
+                    rows.append(_row(n, rep.poses[i], rep.applied[i], src))
+                writer.write_tick(rep.tick, rep.t, rows)
+                for a, b in rep.contacts.collisions:
+                    if a in rep.contacts.newly_halted or b in rep.contacts.newly_halted:
+                        stats.collisions.append((rep.tick, a, b))
+                        log.warning("t=%.2f: %s and %s collided: both halted", rep.t, a, b)
+                for n in rep.contacts.exits:
+                    if n in rep.contacts.newly_halted:
+                        stats.exits.append((rep.tick, n))
+                        log.warning("t=%.2f: %s left the arena: halted", rep.t, n)
+                truth_pub.put(
+                    encode(
+                        Truth(
+                            tick=rep.tick,
+                            t=rep.t,
+                            robots=names,
+                            poses=rep.poses,
+                            commands=rep.applied,
+                            collisions=rep.contacts.collisions,
+                            exits=rep.contacts.exits,
+                        )
+                    )
+                )
+                k += 1
+                if clock == "realtime":
+                    wake = t0 + k * w.dt
+                    left = wake - time.monotonic()
+                    if left > 0:
+                        stop.wait(left)
+                    else:
+                        stats.overruns += 1
+            stats.ticks = k
+            # the final poses: nothing is applied after the last tick
+            writer.write_tick(
+                k,
+                k * w.dt,
+                [
+                    _row(n, world.poses[i], np.zeros(2), "halted" if world.halted[i] else "none")
+                    for i, n in enumerate(names)
+                ],
+            )
+        finally:
+            writer.close()
+            stats.wall_time = time.monotonic() - t0
+            stats.exit_reason = "signal" if stop.is_set() else "done"
+            try:
+                clock_pub.put(encode(Clock(tick=stats.ticks, t=stats.ticks * w.dt, dt=w.dt,
+                                           state="done")))  # fmt: skip
+            except zenoh.ZError as exc:
+                log.warning("could not publish the final clock: %s", exc)
+        stats.sim_time = stats.ticks * w.dt
+        if stats.wall_time > 0:
+            stats.real_time_factor = stats.sim_time / stats.wall_time
+            stats.ticks_per_second = stats.ticks / stats.wall_time
+        with inbox.cond:
+            for n in names:
+                stats.robots[n].malformed = inbox.malformed[n]
+                stats.robots[n].late = inbox.late[n]
+            stats.malformed_unknown_robot = inbox.malformed_unknown
+        stats.halted = [n for i, n in enumerate(names) if world.halted[i]]
+        (out / STATS_FILE).write_text(stats.to_json() + "\n", encoding="utf-8")
+    return stats
+
+
+# ----------------------------------------------------------------------------------------------
+# command line
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario file, or the name of a shipped one")
+    parser.add_argument("--out", "-o", type=Path, required=True, help="output directory")
+    parser.add_argument(
+        "--clock", choices=CLOCKS, default=None, help="lockstep or realtime (default: scenario)"
+    )
+    parser.add_argument("--max-ticks", type=int, default=None, help="steps (default: scenario)")
+    parser.add_argument(
+        "--startup-timeout", type=float, default=30.0, help="wait for the robots (s, default 30)"
+    )
+    parser.add_argument(
+        "--lockstep-timeout", type=float, default=None, help="wait per tick (s, default scenario)"
+    )
+    parser.add_argument(
+        "--watchdog", type=float, default=None, help="command age limit (sim s, default scenario)"
+    )
+    parser.add_argument(
+        "--encoding", choices=("mono8", "features"), default=None, help="frames (default scenario)"
+    )
+    parser.add_argument(
+        "--world-name", default=None, help="key-space prefix (default: the scenario's name)"
+    )
+    parser.add_argument(
+        "--no-fsync", action="store_true", help="flush the trajectory without fsync (faster)"
+    )
+    add_bus_arguments(parser)
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(levelname)s: %(message)s")
+    try:
+        scenario = load_scenario(args.scenario)
+        opts = options_from_args(args)
+        keys = Keys(args.world_name or scenario.world.name)
+    except (ScenarioError, BusError) as exc:
+        print(f"omniform world: {exc}", file=sys.stderr)
+        return 2
+    if args.encoding is not None:
+        from dataclasses import replace
+
+        scenario = replace(scenario, world=replace(scenario.world, encoding=args.encoding))
+    clock = args.clock or scenario.world.clock
+    for name in ("startup_timeout", "lockstep_timeout", "watchdog"):
+        val = getattr(args, name)
+        if val is not None and not (math.isfinite(val) and val >= 0):
+            print(f"omniform world: --{name.replace('_', '-')} must be >= 0", file=sys.stderr)
+            return 2
+    if args.max_ticks is not None and args.max_ticks < 0:
+        print("omniform world: --max-ticks must be >= 0", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        del signum, frame
+        stop.set()
+
+    import signal
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    import zenoh
+
+    frames = make_frame_source(scenario)  # before the session: a bad setup fails early
+
+    def ready() -> None:
+        print(f"omniform world {keys.world}: running {clock}", flush=True)
+
+    try:
+        session = zenoh.open(make_config(opts))
+    except zenoh.ZError as exc:
+        print(f"omniform world: cannot open the zenoh session: {exc}", file=sys.stderr)
+        return 1
+    try:
+        print(f"omniform world {keys.world}: waiting for {', '.join(scenario.names)}", flush=True)
+        stats = run(
+            session,
+            scenario,
+            args.out,
+            keys,
+            clock,
+            max_ticks=args.max_ticks,
+            startup_timeout=args.startup_timeout,
+            lockstep_timeout=args.lockstep_timeout,
+            watchdog=args.watchdog,
+            frames=frames,
+            stop=stop,
+            fsync=not args.no_fsync,
+            on_ready=ready,
+        )
+    finally:
+        session.close()
+    missed = sum(c.missed for c in stats.robots.values())
+    malformed = sum(c.malformed for c in stats.robots.values())
+    print(
+        f"omniform world {keys.world}: {stats.exit_reason} after {stats.ticks} ticks in "
+        f"{stats.wall_time:.2f} s ({stats.ticks_per_second:.1f} ticks/s), missed={missed} "
+        f"malformed={malformed} collisions={len(stats.collisions)} exits={len(stats.exits)}",
+        flush=True,
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="omniform world")
+    configure(parser)
+    return run_cli(parser.parse_args(argv))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
