@@ -1,0 +1,236 @@
+"""End-to-end figures over real processes and a real Zenoh router (loopback).
+
+1. **Frame -> command latency**: this script plays the world for one real follower process
+   (``omniform robot follower``): it renders that follower's frames (the world's own renderer,
+   paper-line poses moving as in the paper's first phase), publishes each on the follower's camera
+   key exactly as the world does, and measures the wall time from ``put`` to the arrival of the
+   ``CmdVel`` answering it (``seq`` = the frame's tick), one frame at a time (lockstep). Printed:
+   p50 / p99 / max, and the follower's own receive -> publish time from its telemetry.
+2. **Real-time factor** of ``omniform run SCENARIO`` in lockstep with the full image pipeline:
+   sim time / wall time of the world loop (``world_stats.json``), and of the whole command
+   (startup and report included).
+
+    .venv/bin/python bench/bench_e2e.py                  # both, paper-line, 100 s
+    .venv/bin/python bench/bench_e2e.py --frames 300 --duration 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _pct(vals: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(vals), q))
+
+
+def latency(scenario: str, follower: str, frames: int) -> dict[str, Any]:
+    import zenoh
+
+    from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
+    from omniform.deploy.scenario import load_scenario
+    from omniform.deploy.supervisor import Supervisor, omniform_argv
+    from omniform.robots.runtime import payload_bytes
+    from omniform.wire import Clock, decode_cmd_vel, decode_estimate, encode
+    from omniform.world_sim.node import make_frame_source
+
+    sc = load_scenario(scenario)
+    keys = Keys(sc.world.name)
+    names = sc.names
+    viewer = names.index(follower)
+    source = make_frame_source(sc)
+    poses0 = np.array([r.start for r in sc.robots], dtype=np.float64)
+    logs = Path(tempfile.mkdtemp(prefix="bench_e2e_"))
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    got: dict[int, float] = {}
+    follower_lat: list[float] = []
+    cond = threading.Condition()
+
+    def on_cmd(sample: Any) -> None:
+        now = time.perf_counter()
+        cmd = decode_cmd_vel(payload_bytes(sample))
+        with cond:
+            got[cmd.seq] = now
+            cond.notify_all()
+
+    def on_est(sample: Any) -> None:
+        est = decode_estimate(payload_bytes(sample))
+        if "latency" in est.timings:
+            follower_lat.append(est.timings["latency"])
+
+    out: dict[str, Any] = {}
+    with Supervisor(logs) as sup:
+        router = sup.spawn("router", omniform_argv("router", "--listen", ep))
+        deadline = time.monotonic() + 30
+        while "listening" not in router.log_tail() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sup.spawn(
+            follower,
+            omniform_argv("robot", "follower", follower, sc.source, "--connect", ep),
+        )
+        conf = make_config(BusOptions(mode="client", connect=(ep,)))
+        with zenoh.open(conf) as session:
+            sub = session.declare_subscriber(keys.cmd_vel(follower), on_cmd)
+            est_sub = session.declare_subscriber(keys.estimate(follower), on_est)
+            cam = session.declare_publisher(
+                keys.camera(follower), congestion_control=zenoh.CongestionControl.DROP
+            )
+            clock = session.declare_publisher(keys.clock)
+            # wait for the follower's subscription to match our publisher
+            deadline = time.monotonic() + 60
+            while (
+                not getattr(cam.matching_status, "matching", False) and time.monotonic() < deadline
+            ):
+                time.sleep(0.05)
+            lat: list[float] = []
+            render: list[float] = []
+            dt = sc.world.dt
+            for k in range(frames):
+                t = k * dt
+                poses = poses0.copy()
+                poses[:, 0] += 0.5 * t  # the paper's first phase: everyone drives at 0.5 m/s
+                t_r = time.perf_counter()
+                payload = encode(source(poses, viewer, k, t))
+                render.append(time.perf_counter() - t_r)
+                t0 = time.perf_counter()
+                cam.put(payload)
+                with cond:
+                    ok = cond.wait_for(lambda k=k: k in got, timeout=5.0)  # type: ignore[misc]
+                if ok:
+                    lat.append(got[k] - t0)
+            clock.put(encode(Clock(tick=frames, t=frames * dt, dt=dt, state="done")))
+            time.sleep(0.3)
+            sub.undeclare()
+            est_sub.undeclare()
+            cam.undeclare()
+            clock.undeclare()
+        warm = lat[10:] if len(lat) > 20 else lat
+        out = {
+            "frames": frames,
+            "answered": len(lat),
+            "frame_to_command_ms": {
+                "p50": 1e3 * _pct(warm, 50),
+                "p99": 1e3 * _pct(warm, 99),
+                "max": 1e3 * max(warm),
+            },
+            "follower_receive_to_publish_ms": {
+                "p50": 1e3 * _pct(follower_lat[10:] or follower_lat, 50),
+                "p99": 1e3 * _pct(follower_lat[10:] or follower_lat, 99),
+            }
+            if follower_lat
+            else None,
+            "render_and_encode_ms_p50": 1e3 * statistics.median(render),
+        }
+    shutil.rmtree(logs, ignore_errors=True)
+    return out
+
+
+def real_time_factor(scenario: str, duration: float | None) -> dict[str, Any]:
+    from omniform.deploy.scenario import load_scenario
+
+    sc = load_scenario(scenario)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_rtf_"))
+    src = Path(sc.source)
+    if duration is not None:
+        text = src.read_text()
+        lines = [
+            f"duration = {duration}" if ln.strip().startswith("duration =") else ln
+            for ln in text.splitlines()
+        ]
+        src = tmp / src.name
+        src.write_text("\n".join(lines) + "\n")
+    out = tmp / "out"
+    t0 = time.monotonic()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "omniform", "run", str(src), "--out", str(out), "--quiet"],
+        start_new_session=True,
+    )
+    try:
+        rc = proc.wait()
+    except KeyboardInterrupt:
+        os.killpg(proc.pid, signal.SIGINT)
+        rc = proc.wait()
+    wall = time.monotonic() - t0
+    stats = json.loads((out / "world_stats.json").read_text())
+    metrics = json.loads((out / "metrics.json").read_text())
+    res = {
+        "scenario": sc.world.name,
+        "sim_s": stats["sim_time"],
+        "world_wall_s": stats["wall_time"],
+        "rtf_world_loop": stats["real_time_factor"],
+        "command_wall_s": wall,
+        "rtf_command": stats["sim_time"] / wall,
+        "exit_status": rc,
+        "missed": {n: c["missed"] for n, c in stats["robots"].items()},
+        "perception_ms_p50": {
+            n: (f.get("perception_ms") or {}).get("p50")
+            for n, f in metrics.get("followers", {}).items()
+        },
+        "frame_to_command_ms_p50_p99": {
+            n: [
+                (f.get("frame_to_command_ms") or {}).get("p50"),
+                (f.get("frame_to_command_ms") or {}).get("p99"),
+            ]
+            for n, f in metrics.get("followers", {}).items()
+        },
+    }
+    shutil.rmtree(tmp, ignore_errors=True)
+    return res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="paper-line")
+    ap.add_argument("--follower", default="follower1")
+    ap.add_argument("--frames", type=int, default=400, help="frames for the latency part")
+    ap.add_argument("--duration", type=float, default=None, help="override the run's duration")
+    ap.add_argument("--skip-latency", action="store_true")
+    ap.add_argument("--skip-rtf", action="store_true")
+    args = ap.parse_args()
+    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}")
+    if not args.skip_latency:
+        lat = latency(args.scenario, args.follower, args.frames)
+        f2c = lat["frame_to_command_ms"]
+        print(
+            f"frame published -> command received ({args.scenario}/{args.follower}, "
+            f"{lat['answered']}/{lat['frames']} answered): p50 {f2c['p50']:.2f} ms, "
+            f"p99 {f2c['p99']:.2f} ms, max {f2c['max']:.2f} ms"
+        )
+        if lat["follower_receive_to_publish_ms"]:
+            fr = lat["follower_receive_to_publish_ms"]
+            print(
+                f"  of which in the follower (receive -> publish): p50 {fr['p50']:.2f} ms, "
+                f"p99 {fr['p99']:.2f} ms; "
+                f"render+encode p50 {lat['render_and_encode_ms_p50']:.2f} ms"
+            )
+    if not args.skip_rtf:
+        rtf = real_time_factor(args.scenario, args.duration)
+        print(
+            f"omniform run {rtf['scenario']} (lockstep, full pipeline): {rtf['sim_s']:.1f} s sim "
+            f"in {rtf['world_wall_s']:.1f} s world loop -> x{rtf['rtf_world_loop']:.2f} real time; "
+            f"whole command {rtf['command_wall_s']:.1f} s -> x{rtf['rtf_command']:.2f} "
+            f"(exit {rtf['exit_status']})"
+        )
+        print(f"  missed commands: {rtf['missed']}")
+        print(f"  perception p50 (ms): {rtf['perception_ms_p50']}")
+        f2c_tel = rtf["frame_to_command_ms_p50_p99"]
+        print(f"  frame->command p50/p99 (ms, follower telemetry): {f2c_tel}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
