@@ -1,0 +1,293 @@
+"""Formation metrics from a trajectory (ground-truth poses) and its scenario, nothing else.
+
+Used by ``omniform baseline`` and ``omniform run``, so every number is computed from the poses the
+world recorded, never from what a process believes.
+
+Definitions (the thresholds are :data:`BEARING_TOL_DEG`, :data:`DISTANCE_TOL`, :data:`HOLD_S`):
+
+* **bearing error** of a follower at a tick: the bearing of its leader's *centre* in the
+  follower's frame, ``atan2(y, x)`` of :func:`omniform.robots.unicycle.relative_pose`, minus
+  ``alpha_d``, wrapped to (-180, 180] deg. (The image bearing of a point equals its ground
+  bearing for a central panoramic camera looking down, so this is also the image error.)
+* **distance error**: ground distance of the two centres minus the desired distance
+  ``D_d = ground_distance_for_radius(r_d, xi, reference_depth)`` (the distance ``r_d`` means);
+  reported in m and relative to ``D_d``.
+* **in formation**: ``|bearing error| <= 5 deg`` and ``|distance error| <= 10 % D_d``.
+* **time to formation**: the first time ``t*`` such that the follower is in formation at every
+  tick of ``[t*, t* + 1 s]`` (``None`` if that never happens). The team's time is the largest of
+  its followers'.
+* **phases**: the (first) leader's schedule rows ``[t_start, t_end)`` the record covers (the last
+  one clipped to the record's end); per follower and phase the
+  mean and max of ``|bearing error|`` and ``|distance error|``, the fraction of ticks in
+  formation, the **settle time** (the first time from the phase start after which it is in
+  formation for 1 s, as for the time to formation; ``None`` if never inside the phase) and the
+  maxima *after* settling.
+* **straight phases after formation**: every tick of a phase with ``omega_l = 0`` from that
+  phase's settle time on (so the initial approach and the recovery after a turn are excluded).
+* **separation**: centre distance between two robots; the minimum over every pair and tick, per
+  follower the minimum to any other robot. A **collision** is a centre distance below
+  ``2 robot_radius`` (bodies overlap); it is counted once per pair each time it begins.
+
+:func:`compute_metrics` returns a JSON-serialisable dict (see its docstring for the keys).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from omniform.deploy.scenario import RobotSpec, Scenario
+from omniform.perception.camera import ground_distance_for_radius
+from omniform.world_sim.trajectory import Trajectory
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+__all__ = [
+    "BEARING_TOL_DEG",
+    "DISTANCE_TOL",
+    "HOLD_S",
+    "MetricsError",
+    "compute_metrics",
+    "desired_distance",
+    "first_hold",
+    "formation_errors",
+    "metrics_to_dict",
+    "nearest_distances",
+    "pair_distances",
+]
+
+BEARING_TOL_DEG = 5.0
+DISTANCE_TOL = 0.10
+HOLD_S = 1.0
+
+
+class MetricsError(ValueError):
+    """The trajectory does not match the scenario (a robot missing, no ticks)."""
+
+
+def desired_distance(robot: RobotSpec, sc: Scenario) -> float:
+    """The ground distance (m) of the leader's centre that ``r_d`` means for this follower."""
+    w = sc.world
+    return float(ground_distance_for_radius(robot.r_d, w.xi, w.reference_depth))
+
+
+def formation_errors(
+    traj: Trajectory, sc: Scenario, follower: str
+) -> tuple[FloatArray, FloatArray, float]:
+    """Bearing error (rad, wrapped) ``(K,)`` and distance error (m) ``(K,)`` of ``follower``
+    against its leader at every tick, and the desired distance ``D_d`` (m)."""
+    robot = sc.robot(follower)
+    if robot.role != "follower" or robot.follows is None:
+        raise MetricsError(f"{follower!r} is not a follower")
+    try:
+        pf = traj.pose(follower)
+        pl = traj.pose(robot.follows)
+    except KeyError as exc:
+        raise MetricsError(str(exc)) from None
+    dx, dy = pl[:, 0] - pf[:, 0], pl[:, 1] - pf[:, 1]
+    c, s = np.cos(pf[:, 2]), np.sin(pf[:, 2])
+    x, y = c * dx + s * dy, -s * dx + c * dy
+    bearing = np.arctan2(y, x)
+    e_b = np.mod(bearing - robot.alpha_d + math.pi, 2.0 * math.pi) - math.pi
+    e_b = np.where(e_b == -math.pi, math.pi, e_b)
+    D_d = desired_distance(robot, sc)
+    return np.asarray(e_b), np.asarray(np.hypot(x, y) - D_d), D_d
+
+
+def pair_distances(traj: Trajectory) -> FloatArray:
+    """Centre distances ``(R, R, K)`` between every two robots (``inf`` on the diagonal)."""
+    p = traj.poses[:, :, :2]
+    d = p[:, None, :, :] - p[None, :, :, :]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    idx = np.arange(len(traj.names))
+    dist[idx, idx, :] = np.inf
+    return np.asarray(dist)
+
+
+def nearest_distances(traj: Trajectory) -> FloatArray:
+    """Per robot and tick the centre distance to the nearest other robot, ``(R, K)``."""
+    return np.asarray(np.min(pair_distances(traj), axis=1))
+
+
+def first_hold(ok: BoolArray, t: FloatArray, hold: float, start: int = 0) -> int | None:
+    """The first index ``k >= start`` with ``ok`` true at every tick of ``[t[k], t[k] + hold]``
+    (the window must lie inside the record), or ``None``."""
+    n = ok.shape[0]
+    # run[k] = index of the first False at or after k (n if none)
+    nxt = np.full(n + 1, n, dtype=np.int64)
+    for k in range(n - 1, -1, -1):
+        nxt[k] = k if not ok[k] else nxt[k + 1]
+    for k in range(start, n):
+        if not ok[k]:
+            continue
+        end_t = t[k] + hold - 1e-9
+        last = nxt[k] - 1  # last index of this run of True
+        if last >= n - 1 and t[n - 1] < end_t:
+            return None  # the record ends before the hold is complete
+        if t[last] >= end_t:
+            return k
+    return None
+
+
+def _stats(e_b: FloatArray, e_d: FloatArray, D_d: float, ok: BoolArray) -> dict[str, Any]:
+    if e_b.size == 0:
+        return {
+            "ticks": 0,
+            "bearing_error_mean_deg": None,
+            "bearing_error_max_deg": None,
+            "distance_error_mean": None,
+            "distance_error_max": None,
+            "distance_error_mean_m": None,
+            "distance_error_max_m": None,
+            "in_formation_fraction": None,
+        }
+    ab, ad = np.degrees(np.abs(e_b)), np.abs(e_d)
+    return {
+        "ticks": int(e_b.size),
+        "bearing_error_mean_deg": float(ab.mean()),
+        "bearing_error_max_deg": float(ab.max()),
+        "distance_error_mean": float(ad.mean() / D_d),
+        "distance_error_max": float(ad.max() / D_d),
+        "distance_error_mean_m": float(ad.mean()),
+        "distance_error_max_m": float(ad.max()),
+        "in_formation_fraction": float(np.mean(ok)),
+    }
+
+
+def compute_metrics(traj: Trajectory, sc: Scenario) -> dict[str, Any]:
+    """Formation metrics (see the module docstring) as a JSON-serialisable dict::
+
+        {"scenario", "dt", "duration_s", "thresholds": {...}, "robot_diameter",
+         "time_to_formation" (s | None), "min_separation" (m), "min_separation_pair",
+         "min_separation_t", "collisions" (events), "collision_pairs": [...],
+         "followers": {name: {"leader", "desired_bearing_deg", "desired_distance",
+                              "time_to_formation", "min_separation", "nearest_robot",
+                              "collisions", "final_bearing_error_deg", "final_distance_error",
+                              "phases": [{"t_start", "t_end", "v", "omega", "settle_time",
+                                          <stats>, "after_settle": <stats>}],
+                              "straight_after_formation": <stats> + {"duration_s"}}}}
+
+    where ``<stats>`` are ``bearing_error_mean_deg``/``_max_deg`` (deg), ``distance_error_mean``/
+    ``_max`` (fraction of the desired distance), ``distance_error_mean_m``/``_max_m`` (m),
+    ``in_formation_fraction`` and ``ticks``.
+    """
+    for r in sc.robots:
+        if r.name not in traj.names:
+            raise MetricsError(f"robot {r.name!r} of {sc.source} is not in the trajectory")
+    t = traj.t
+    if t.size == 0:
+        raise MetricsError("the trajectory has no ticks")
+    dt = sc.world.dt
+    # the leader's phases that the record covers (the last one clipped to the record's end)
+    phases = [
+        (t0, min(t1, float(t[-1])), v, w)
+        for t0, t1, v, w in (sc.leader_phases() or [(0.0, float(t[-1]), 0.0, 0.0)])
+        if t0 <= float(t[-1]) + 1e-9
+    ]
+    dist = pair_distances(traj)
+    R = len(traj.names)
+    diameter = 2.0 * sc.world.robot_radius
+    # separations and collisions
+    iu, ju = np.triu_indices(R, k=1)
+    if iu.size:
+        pd = dist[iu, ju, :]  # (P, K)
+        p_min = int(np.argmin(np.min(pd, axis=1)))
+        k_min = int(np.argmin(pd[p_min]))
+        min_sep = float(pd[p_min, k_min])
+        min_pair = [traj.names[iu[p_min]], traj.names[ju[p_min]]]
+        min_t = float(t[k_min])
+        touching = pd < diameter
+        starts = touching & ~np.concatenate([np.zeros((pd.shape[0], 1), bool), touching[:, :-1]], 1)
+        events = starts.sum(axis=1)
+    else:
+        min_sep, min_pair, min_t = math.inf, [], None
+        touching = np.zeros((0, t.size), bool)
+        events = np.zeros(0, int)
+    collision_pairs = []
+    per_robot_collisions = dict.fromkeys(traj.names, 0)
+    for p in range(iu.size):
+        if events[p]:
+            a, b = traj.names[iu[p]], traj.names[ju[p]]
+            collision_pairs.append(
+                {
+                    "pair": [a, b],
+                    "events": int(events[p]),
+                    "t_first": float(t[int(np.argmax(touching[p]))]),
+                    "ticks": int(touching[p].sum()),
+                }
+            )
+            per_robot_collisions[a] += int(events[p])
+            per_robot_collisions[b] += int(events[p])
+    followers: dict[str, Any] = {}
+    ttfs: list[float | None] = []
+    for robot in sc.followers:
+        e_b, e_d, D_d = formation_errors(traj, sc, robot.name)
+        ok = (np.degrees(np.abs(e_b)) <= BEARING_TOL_DEG) & (np.abs(e_d) <= DISTANCE_TOL * D_d)
+        k_f = first_hold(ok, t, HOLD_S)
+        ttf = float(t[k_f]) if k_f is not None else None
+        ttfs.append(ttf)
+        i = traj.index(robot.name)
+        nearest = dist[i]  # (R, K)
+        j_near = int(np.argmin(np.min(nearest, axis=1)))
+        ph_out = []
+        straight = np.zeros(t.size, dtype=bool)
+        for n_ph, (t0, t1, v, w) in enumerate(phases):
+            last = n_ph == len(phases) - 1
+            mask = (t >= t0 - 1e-9) & ((t <= t1 + 1e-9) if last else (t < t1 - 1e-9))
+            idx = np.nonzero(mask)[0]
+            entry: dict[str, Any] = {"t_start": t0, "t_end": t1, "v": v, "omega": w}
+            entry.update(_stats(e_b[idx], e_d[idx], D_d, ok[idx]))
+            settle = None
+            if idx.size:
+                k_s = first_hold(ok, t, HOLD_S, start=int(idx[0]))
+                if k_s is not None and k_s <= int(idx[-1]):
+                    settle = k_s
+            entry["settle_time"] = float(t[settle] - t0) if settle is not None else None
+            after = idx[idx >= settle] if settle is not None else idx[:0]
+            entry["after_settle"] = _stats(e_b[after], e_d[after], D_d, ok[after])
+            if w == 0.0 and settle is not None:
+                straight[after] = True
+            ph_out.append(entry)
+        sa = _stats(e_b[straight], e_d[straight], D_d, ok[straight])
+        sa["duration_s"] = float(np.sum(straight) * dt)
+        followers[robot.name] = {
+            "leader": robot.follows,
+            "desired_bearing_deg": math.degrees(robot.alpha_d),
+            "desired_distance": D_d,
+            "time_to_formation": ttf,
+            "min_separation": float(np.min(nearest)),
+            "nearest_robot": traj.names[j_near],
+            "collisions": per_robot_collisions[robot.name],
+            "final_bearing_error_deg": float(np.degrees(e_b[-1])),
+            "final_distance_error": float(e_d[-1] / D_d),
+            "phases": ph_out,
+            "straight_after_formation": sa,
+        }
+    team_ttf = None if (not ttfs or any(x is None for x in ttfs)) else max(ttfs)  # type: ignore[type-var]
+    return {
+        "scenario": sc.world.name,
+        "dt": dt,
+        "duration_s": float(t[-1]),
+        "thresholds": {
+            "bearing_deg": BEARING_TOL_DEG,
+            "distance_fraction": DISTANCE_TOL,
+            "hold_s": HOLD_S,
+        },
+        "robot_diameter": diameter,
+        "time_to_formation": team_ttf,
+        "min_separation": min_sep,
+        "min_separation_pair": min_pair,
+        "min_separation_t": min_t,
+        "collisions": int(np.sum(events)),
+        "collision_pairs": collision_pairs,
+        "followers": followers,
+    }
+
+
+def metrics_to_dict(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The metrics as a plain dict (they already are one; kept for callers that convert)."""
+    return dict(metrics)
