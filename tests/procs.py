@@ -236,8 +236,10 @@ atexit.register(_reap_all_at_exit)
 class ProcGroup:
     """Spawns processes and reaps every one of them on exit (reverse order)."""
 
-    def __init__(self) -> None:
+    def __init__(self, int_wait: float = 10.0, term_wait: float = 3.0) -> None:
         self.procs: list[Proc] = []
+        self.int_wait = int_wait
+        self.term_wait = term_wait
 
     def spawn(
         self,
@@ -254,7 +256,7 @@ class ProcGroup:
     def stop_all(self) -> None:
         for p in reversed(self.procs):
             try:
-                p.stop()
+                p.stop(self.int_wait, self.term_wait)
             finally:
                 _LIVE.discard(p)
 
