@@ -25,9 +25,12 @@ pyramid level over that level's pixels (packed contiguously), then one gather in
 robots cost a ray/cylinder intersection only inside their projected bounding box.
 
 Level of detail. A pixel samples pyramid level ``round(log2(sigma / texel) + lod_bias)`` where
-``sigma`` is the major semi-axis scale of its ground footprint (largest singular value of the
+``sigma`` is the length of the major axis of its ground footprint (largest singular value of the
 pixel -> ground Jacobian, metres per pixel). Near the horizon the footprint is very elongated
-(radially); choosing the major axis trades tangential sharpness for freedom from aliasing.
+(radially); the major axis avoids aliasing, and ``lod_bias = -1.5`` (the Gaussian pyramid is
+already low-passed below its texel size) minimises the error against a 6x6-supersampled,
+box-filtered reference in the minified ring: about half the error of sampling level 0 everywhere
+(which aliases), and no loss near the robot where level 0 is used anyway.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ __all__ = [
     "LABEL_GROUND",
     "LABEL_SELF",
     "LABEL_SKY",
+    "LOD_BIAS",
     "SELF_VALUE",
     "SKY_VALUE",
     "BodyProjection",
@@ -80,6 +84,7 @@ F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
 I16 = NDArray[np.int16]
 
+LOD_BIAS = -1.5  # tuned against a supersampled reference (tests/test_render.py)
 _ROW = 256  # width of the packed per-level ground buffers
 _D_CLAMP = 5000.0  # metres: ground hit points farther than this are pulled in (top pyramid level)
 _BBOX_SAMPLES = 48  # points per rim circle for a robot's image bounding box
@@ -210,7 +215,7 @@ class Renderer:
         ground: GroundTexture | None = None,
         sky_value: int = SKY_VALUE,
         self_value: int = SELF_VALUE,
-        lod_bias: float = 0.0,
+        lod_bias: float = LOD_BIAS,
     ) -> None:
         _check_body(camera, robot_radius, robot_height)
         for name, val in (("sky_value", sky_value), ("self_value", self_value)):

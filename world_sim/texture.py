@@ -140,14 +140,15 @@ class GroundTexture:
             raise TextureError(f"level {level} not in [0, {self.n_levels})")
         lv = self.levels[level]
         n = lv.shape[0]
-        c = np.mod(p / self.level_texel_m(level), n)
+        c = np.mod(p / self.level_texel_m(level), n).astype(np.float32)
+        m = c.shape[0]
+        rows = max(-(-m // 1024), 1)
+        mp = np.zeros((rows * 1024, 2), dtype=np.float32)
+        mp[:m] = c
         out = cv2.remap(
-            lv,
-            c[:, 0].astype(np.float32).reshape(-1, 1),
-            c[:, 1].astype(np.float32).reshape(-1, 1),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_WRAP,
+            lv, mp.reshape(rows, 1024, 2), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP
         )
+        out = out.reshape(-1)[:m]
         return np.asarray(out, dtype=np.float64).reshape(-1)
 
 

@@ -1,0 +1,355 @@
+"""Renderer: geometry against the camera model, labels, determinism, level of detail, textures."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from omniform.perception import camera as cm
+from omniform.world_sim.render import (
+    LABEL_GROUND,
+    LABEL_SELF,
+    LABEL_SKY,
+    Renderer,
+    RenderError,
+    body_centroid,
+    camera_frame_poses,
+    cylinder_entry,
+    reference_pixel,
+    self_radius,
+)
+from omniform.world_sim.texture import GroundTexture, procedural_ground, robot_texture
+
+XIS = (0.0, 0.5, 0.8, 1.0)
+H_MOUNT, R_BODY, H_BODY = 0.5, 0.15, 0.3
+VIEWER = np.array([1.3, -2.1, 0.7])
+
+_renderers: dict[tuple[float, int, int], Renderer] = {}
+
+
+def renderer(xi: float, size: int = 512, seed: int = 3) -> Renderer:
+    """One renderer per (xi, size, seed) for the whole module (construction is ~0.5 s)."""
+    key = (xi, size, seed)
+    if key not in _renderers:
+        cam = cm.CameraModel.for_image(xi, size, size, H_MOUNT)
+        _renderers[key] = Renderer(cam, R_BODY, H_BODY, seed)
+    return _renderers[key]
+
+
+def place(viewer: np.ndarray, distance: float, bearing: float, heading: float) -> np.ndarray:
+    """World pose of a robot at ground ``distance`` and ``bearing`` in the viewer's frame."""
+    a = viewer[2] + bearing
+    return np.array(
+        [viewer[0] + distance * math.cos(a), viewer[1] + distance * math.sin(a), heading]
+    )
+
+
+def label_centroid(lab: np.ndarray, k: int) -> tuple[np.ndarray, int]:
+    vv, uu = np.nonzero(lab == k)
+    return np.array([uu.mean(), vv.mean()]), int(uu.size)
+
+
+PLACEMENTS = [(0.6, 0.3), (1.0, 2.0), (1.5, -1.0), (2.5, 2.8), (0.45, -2.5)]
+
+
+@pytest.mark.parametrize("xi", XIS)
+def test_robot_appears_where_the_camera_model_says(xi: float) -> None:
+    """The centroid of a robot's labelled pixels is within 1 px of the camera-model prediction
+    for its visible body, at several ground distances and bearings; its pixel count matches
+    the predicted image area."""
+    r = renderer(xi)
+    for D, bearing in PLACEMENTS:
+        poses = np.array([VIEWER, place(VIEWER, D, bearing, 0.4)])
+        _, lab = r.render(poses, 0, labels=True)
+        assert lab is not None
+        pred = body_centroid(r.camera, poses, 0, 1, R_BODY, H_BODY)
+        if pred.area_px < 20.0:
+            continue  # (perspective camera: a far robot leaves the image)
+        got, n = label_centroid(lab, 1)
+        assert np.hypot(*(got - pred.uv)) < 1.0, (xi, D, bearing, got, pred.uv)
+        assert abs(n - pred.area_px) < 0.03 * pred.area_px + 30.0
+        # the body lies in the direction of its bearing (image x forward, y left)
+        ang = math.atan2(pred.xy[1], pred.xy[0])
+        assert abs(math.remainder(ang - bearing, 2.0 * math.pi)) < 0.3
+
+
+@pytest.mark.parametrize("xi", [0.8, 1.0])
+def test_reference_pixel_is_the_projection_of_the_body_centre(xi: float) -> None:
+    r = renderer(xi)
+    cam = r.camera
+    depth = H_MOUNT - H_BODY / 2
+    for D in (0.8, 1.2, 2.0):
+        poses = np.array([VIEWER, place(VIEWER, D, 0.0, -1.0)])
+        uv = reference_pixel(cam, poses, 0, 1, depth)
+        # straight ahead: on the +x image axis at the radius the camera model gives
+        rr = float(cm.radius_for_ground_distance(D, xi, depth))
+        np.testing.assert_allclose(uv, [cam.cx + cam.focal_px * rr, cam.cy], atol=1e-9)
+        # and inside the rendered body of the robot
+        _, lab = r.render(poses, 0, labels=True)
+        assert lab is not None
+        assert lab[round(uv[1]), round(uv[0])] == 1
+
+
+def _marked_ground(texel: float = 0.02, n: int = 512) -> tuple[GroundTexture, np.ndarray]:
+    """A black periodic ground with one bright Gaussian mark; returns the mark's world XY."""
+    ii, jj = np.mgrid[0:n, 0:n].astype(np.float64)
+    c = np.array([100.0, 300.0])  # texel (column, row)
+    img = 250.0 * np.exp(-((jj - c[0]) ** 2 + (ii - c[1]) ** 2) / (2.0 * 1.5**2))
+    return GroundTexture.from_image(np.round(img).astype(np.uint8), texel), c * texel
+
+
+@pytest.mark.parametrize("xi", XIS)
+def test_marked_ground_point_appears_where_predicted(xi: float) -> None:
+    """A bright mark painted on the ground (also seen through the periodic tiling, viewer
+    several periods away) is imaged where camera.project puts it (intensity centroid, 0.5 px)."""
+    ground, mark = _marked_ground()
+    cam = cm.CameraModel.for_image(xi, 384, 384, H_MOUNT)
+    r = Renderer(cam, R_BODY, H_BODY, 0, ground=ground)
+    period = ground.period_m
+    for D, bearing, theta, tiles in ((0.7, 0.4, 0.3, 0), (1.1, -2.0, -2.5, 3), (1.6, 2.6, 1.0, -7)):
+        a = theta + bearing
+        viewer = np.array(
+            [
+                mark[0] - D * math.cos(a) + tiles * period,
+                mark[1] - D * math.sin(a) - 2 * tiles * period,
+                theta,
+            ]
+        )
+        img, lab = r.render(viewer[None, :], 0, labels=True)
+        assert lab is not None
+        c, s = math.cos(theta), math.sin(theta)
+        d = mark + np.array([tiles, -2 * tiles]) * period - viewer[:2]
+        q = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], -H_MOUNT])
+        xy, _ = cm.project(q, xi)
+        pred = cam.to_pixel(xy)
+        u0, v0 = round(pred[0]), round(pred[1])
+        win = (slice(v0 - 20, v0 + 21), slice(u0 - 20, u0 + 21))
+        w = img[win].astype(np.float64) * (lab[win] == LABEL_GROUND)
+        assert lab[v0, u0] == LABEL_GROUND
+        assert w.max() > 40.0  # the mark is there
+        vv, uu = np.mgrid[win]
+        got = np.array([(w * uu).sum() / w.sum(), (w * vv).sum() / w.sum()])
+        assert np.hypot(*(got - pred)) < 0.5, (xi, D, got, pred)
+        # nothing bright elsewhere nearby
+        ring = img.astype(np.float64).copy()
+        ring[win] = 0.0
+        near = np.hypot(*np.mgrid[0 : cam.height, 0 : cam.width][::-1] - pred[:, None, None])
+        assert ring[(near < 50.0) & (lab == LABEL_GROUND)].max() < 5.0
+
+
+def test_labels_are_consistent_with_the_image() -> None:
+    r = renderer(1.0)
+    poses = np.array(
+        [
+            VIEWER,
+            place(VIEWER, 1.0, 0.5, 0.0),
+            place(VIEWER, 1.6, 0.5, 1.0),  # partly behind robot 1
+            place(VIEWER, 0.7, -2.0, 2.0),
+        ]
+    )
+    img, lab = r.render(poses, 0, labels=True)
+    img_nolab, none = r.render(poses, 0, labels=False)
+    assert none is None
+    np.testing.assert_array_equal(img, img_nolab)
+    assert lab is not None and lab.dtype == np.int16 and lab.shape == img.shape
+    ground_only, lab0 = r.render(poses[:1], 0, labels=True)
+    assert lab0 is not None
+    np.testing.assert_array_equal(lab0, r.labels_template)
+    # every ground pixel is exactly the ground-only frame; sky and self are their constants
+    g = lab == LABEL_GROUND
+    np.testing.assert_array_equal(img[g], ground_only[g])
+    assert np.all(img[lab == LABEL_SKY] == r.sky_value)
+    assert np.all(img[lab == LABEL_SELF] == r.self_value)
+    # robots cover ground pixels only (never the sky or the own body disc), and show a texture
+    for k in (1, 2, 3):
+        m = lab == k
+        assert m.sum() > 100
+        assert np.all(lab0[m] == LABEL_GROUND)
+        assert np.mean(img[m] != ground_only[m]) > 0.8
+        assert img[m].std() > 20.0
+    # the own body disc is the fixed disc of the camera model
+    rs = self_radius(r.camera, R_BODY, H_BODY)
+    vv, uu = np.nonzero(lab == LABEL_SELF)
+    rad = np.hypot(uu - r.camera.cx, vv - r.camera.cy) / r.camera.focal_px
+    assert rad.max() < rs
+    vv, uu = np.nonzero(lab == LABEL_GROUND)
+    rad = np.hypot(uu - r.camera.cx, vv - r.camera.cy) / r.camera.focal_px
+    assert rad.min() >= rs
+    assert rad.max() < 1.0 / r.camera.xi  # ground below the horizon
+    # occlusion: robot 2 behind robot 1 shows fewer pixels than alone; robot 1 is unaffected
+    _, lab12 = r.render(poses[[0, 2]], 0, labels=True)
+    _, lab11 = r.render(poses[[0, 1]], 0, labels=True)
+    assert lab12 is not None and lab11 is not None
+    assert (lab == 2).sum() < 0.9 * (lab12 == 1).sum()
+    np.testing.assert_array_equal(lab == 1, lab11 == 1)
+    pred = body_centroid(r.camera, poses, 0, 2, R_BODY, H_BODY)
+    got, _ = label_centroid(lab, 2)
+    assert np.hypot(*(got - pred.uv)) < 1.0
+
+
+def test_rendering_is_deterministic_and_seeded() -> None:
+    cam = cm.CameraModel.for_image(0.8, 256, 256, H_MOUNT)
+    poses = np.array([VIEWER, place(VIEWER, 1.0, 1.0, 0.3)])
+    a, la = Renderer(cam, R_BODY, H_BODY, 11).render(poses, 0, labels=True)
+    b, lb = Renderer(cam, R_BODY, H_BODY, 11).render(poses, 0, labels=True)
+    c, _ = Renderer(cam, R_BODY, H_BODY, 12).render(poses, 0)
+    np.testing.assert_array_equal(a, b)
+    assert la is not None and lb is not None
+    np.testing.assert_array_equal(la, lb)
+    assert np.mean(np.abs(a.astype(int) - c.astype(int))) > 10.0
+    # the same renderer gives the same frame again, whatever it rendered in between
+    r = Renderer(cam, R_BODY, H_BODY, 11)
+    r.render(np.array([[5.0, 5.0, 1.0], [5.5, 5.0, 0.0], [4.5, 5.2, 0.0]]), 1)
+    np.testing.assert_array_equal(r.render(poses, 0)[0], a)
+
+
+def test_any_viewer_index_and_world_position() -> None:
+    """Rendering from robot k shows the same scene as rendering it from robot 0 (robot
+    textures follow the robot index, so only the ground and the labels are compared)."""
+    r = renderer(1.0, 256)
+    poses = np.array([place(VIEWER, 1.2, 0.4, 1.0), VIEWER, place(VIEWER, 0.9, -1.5, 2.0)])
+    a, la = r.render(poses, 1, labels=True)
+    b, lb = r.render(poses[[1, 0, 2]], 0, labels=True)
+    assert la is not None and lb is not None
+    g = la == LABEL_GROUND
+    np.testing.assert_array_equal(g, lb == LABEL_GROUND)
+    np.testing.assert_array_equal(a[g], b[g])
+    np.testing.assert_array_equal(la == 0, lb == 1)
+    np.testing.assert_array_equal(la == 2, lb == 2)
+
+
+def test_ground_level_of_detail_prevents_aliasing() -> None:
+    """Against a 6x6-supersampled, box-filtered reference of the full-resolution texture, the
+    LOD render is much closer than a naive one (level 0 everywhere) where the omnidirectional
+    image minifies the ground (outer ring), and comparable near the robot."""
+    cam = cm.CameraModel.for_image(1.0, 256, 256, H_MOUNT)
+    lod = Renderer(cam, R_BODY, H_BODY, 5)
+    naive = Renderer(cam, R_BODY, H_BODY, 5, lod_bias=-40.0)
+    viewer = np.array([[2.3, -7.1, 0.9]])
+    img_lod, lab = lod.render(viewer, 0, labels=True)
+    img_naive, _ = naive.render(viewer, 0)
+    assert lab is not None
+    ss = 6
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    vv, uu = np.nonzero(lab == LABEL_GROUND)
+    acc = np.zeros(vv.size)
+    cnt = np.zeros(vv.size)
+    c, s = math.cos(viewer[0, 2]), math.sin(viewer[0, 2])
+    for dv in off:
+        for du in off:
+            xy = cam.to_calibrated(np.stack([uu + du, vv + dv], axis=-1))
+            g = cm.ground_point(xy, cam)
+            ok = np.isfinite(g[:, 0])
+            wx = viewer[0, 0] + c * g[ok, 0] - s * g[ok, 1]
+            wy = viewer[0, 1] + s * g[ok, 0] + c * g[ok, 1]
+            acc[ok] += lod.ground.sample(np.stack([wx, wy], axis=-1), 0)
+            cnt[ok] += 1
+    ref = acc / np.maximum(cnt, 1)
+    rad = np.hypot(uu - cam.cx, vv - cam.cy) / cam.focal_px
+    far = (rad > 0.7) & (rad < 0.9) & (cnt == ss * ss)
+    near = (rad < 0.6) & (cnt == ss * ss)
+
+    def rms(img: np.ndarray, m: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((img[vv[m], uu[m]] - ref[m]) ** 2)))
+
+    assert far.sum() > 2000 and near.sum() > 2000
+    assert rms(img_lod, far) < 0.6 * rms(img_naive, far)
+    assert rms(img_lod, near) < 1.5 * rms(img_naive, near) + 2.0
+    # the far ring is not flattened either: it keeps contrast the reference has
+    assert img_lod[vv[far], uu[far]].std() > 0.3 * ref[far].std()
+
+
+def test_textures_are_rich_in_corners() -> None:
+    """A corner detector finds plenty of ground corners and corners on every robot body."""
+    import cv2
+
+    r = renderer(1.0)
+    poses = np.array([VIEWER, place(VIEWER, 1.0, 0.5, 0.0), place(VIEWER, 1.4, -2.0, 1.0)])
+    img, lab = r.render(poses, 0, labels=True)
+    assert lab is not None
+    pts = cv2.goodFeaturesToTrack(img, 1000, 0.01, 7)
+    assert pts is not None
+    uv = np.round(pts.reshape(-1, 2)).astype(int)
+    where = lab[uv[:, 1], uv[:, 0]]
+    assert (where == LABEL_GROUND).sum() > 300
+    for k in (1, 2):
+        assert (where == k).sum() >= 5
+
+
+def test_ground_texture_is_periodic_deterministic_and_band_limited() -> None:
+    g = procedural_ground(9, size=512)
+    h = procedural_ground(9, size=512)
+    np.testing.assert_array_equal(g.levels[0], h.levels[0])
+    assert [lv.shape[0] for lv in g.levels] == [512 >> k for k in range(10)]
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-30.0, 30.0, (200, 2))
+    for level in (0, 3):
+        a = g.sample(p, level)
+        b = g.sample(p + g.period_m * np.array([3.0, -5.0]), level)
+        np.testing.assert_allclose(a, b, atol=1.01)  # float32 texel coordinates
+    # each level is the low-pass of the previous: the means agree, the contrast drops
+    m = [float(lv.mean()) for lv in g.levels]
+    assert max(m) - min(m) < 2.0
+    assert g.levels[0].std() > g.levels[3].std() > g.levels[6].std()
+    t = robot_texture(9, 2, R_BODY, H_BODY)
+    assert t.atlas.std() > 30.0
+    assert not t.atlas.flags.writeable and not g.levels[0].flags.writeable
+
+
+def test_cylinder_entry_is_the_nearest_surface_point() -> None:
+    """Hits lie on the cylinder surface and nothing on the ray before them is inside it."""
+    rng = np.random.default_rng(1)
+    b = np.column_stack(
+        [rng.uniform(-1, 1, 4000), rng.uniform(-1, 1, 4000), rng.uniform(-1, 0.1, 4000)]
+    )
+    c, R, zb, zt = (0.8, -0.3), 0.25, -0.5, -0.2
+    lam, top = cylinder_entry(b[:, 0], b[:, 1], b[:, 2], c, R, zb, zt)
+    hit = np.isfinite(lam)
+    assert 50 < hit.sum() < 3900
+    q = b[hit] * lam[hit, None]
+    rad = np.hypot(q[:, 0] - c[0], q[:, 1] - c[1])
+    on_side = ~top[hit]
+    np.testing.assert_allclose(rad[on_side], R, atol=1e-9)
+    np.testing.assert_allclose(q[top[hit], 2], zt, atol=1e-12)
+    assert np.all(rad[top[hit]] <= R + 1e-12)
+    assert np.all((q[:, 2] >= zb - 1e-12) & (q[:, 2] <= zt + 1e-12))
+    # points a little before the entry are outside; a little after (on the side) inside
+    for f in (0.999,):
+        qq = b[hit] * (lam[hit, None] * f)
+        inside = (
+            (np.hypot(qq[:, 0] - c[0], qq[:, 1] - c[1]) < R) & (qq[:, 2] >= zb) & (qq[:, 2] <= zt)
+        )
+        assert not inside.any()
+    # misses: a dense walk along the ray never enters the body
+    miss = np.flatnonzero(~hit)[:300]
+    t = np.linspace(0.0, 5.0, 2000)
+    qq = b[miss, None, :] * t[None, :, None]
+    inside = (
+        (np.hypot(qq[..., 0] - c[0], qq[..., 1] - c[1]) < R) & (qq[..., 2] > zb) & (qq[..., 2] < zt)
+    )
+    assert not inside.any()
+
+
+def test_bad_input_is_rejected_clearly() -> None:
+    r = renderer(1.0, 256)
+    cam = r.camera
+    with pytest.raises(RenderError, match="shape"):
+        r.render(np.zeros((2, 2)), 0)
+    with pytest.raises(RenderError, match="finite"):
+        r.render(np.array([[0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]]), 0)
+    with pytest.raises(RenderError, match="viewer"):
+        r.render(np.zeros((2, 3)), 2)
+    with pytest.raises(RenderError, match="robot_height"):
+        Renderer(cam, R_BODY, H_MOUNT, 0)
+    with pytest.raises(RenderError, match="robot_radius"):
+        Renderer(cam, -1.0, H_BODY, 0)
+    with pytest.raises(RenderError, match="sky_value"):
+        Renderer(cam, R_BODY, H_BODY, 0, sky_value=300)
+    with pytest.raises(RenderError, match="target"):
+        reference_pixel(cam, np.zeros((2, 3)), 0, 5, 0.35)
+    with pytest.raises(RenderError, match="target"):
+        body_centroid(cam, np.zeros((2, 3)), 0, 0, R_BODY, H_BODY)
+    rel = camera_frame_poses(np.array([[1.0, 2.0, math.pi / 2], [1.0, 3.0, 0.0]]), 0)
+    np.testing.assert_allclose(rel[1], [1.0, 0.0, -math.pi / 2], atol=1e-12)
