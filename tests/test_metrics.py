@@ -148,7 +148,7 @@ def test_collisions_are_counted_per_contact(tmp_path: Path) -> None:
 
 
 def test_first_hold_edges() -> None:
-    t = np.arange(20) * DT
+    t = np.arange(20, dtype=np.float64) * DT
     ok = np.ones(20, dtype=bool)
     assert first_hold(ok, t, 1.0) == 0
     assert first_hold(ok, t, 1.9) == 0
