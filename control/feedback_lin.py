@@ -8,7 +8,9 @@ singular at ``x = 0`` (``det H = x (1 - rho r^2) / lambda``) and on the horizon 
 There the law falls back to the damped least-squares solution
 ``u = -(H^T H + mu^2 I)^{-1} H^T b`` (finite, and the least-squares best motion when the robot
 cannot produce the requested image velocity), evaluated at a radius clipped inside the horizon,
-and the command is flagged as saturated. Every command is clipped to the robot's limits.
+and the command is flagged as saturated. A command beyond the robot's limits is scaled down as a
+whole (``(v, omega) * s``, ``s <= 1``), so the image velocity keeps the direction (9) asks for
+and, where ``H`` is invertible, the output still moves straight towards ``(x_d, y_d)``.
 """
 
 from __future__ import annotations
@@ -56,10 +58,14 @@ def feedback_linearization_law(
     v_raw, w_raw = float(u[0]), float(u[1])
     if not (math.isfinite(v_raw) and math.isfinite(w_raw)):
         return Command.stop("internal: non-finite command")
-    v = min(max(v_raw, -plant.v_max), plant.v_max)
-    w = min(max(w_raw, -plant.omega_max), plant.omega_max)
-    if v != v_raw:
+    # scale (v, omega) together: the image velocity keeps the direction (9) asks for
+    scale = 1.0
+    if abs(v_raw) > plant.v_max:
+        scale = plant.v_max / abs(v_raw)
         reasons.append("v limit")
-    if w != w_raw:
+    if abs(w_raw) > plant.omega_max:
+        scale = min(scale, plant.omega_max / abs(w_raw))
         reasons.append("omega limit")
+    v = min(max(v_raw * scale, -plant.v_max), plant.v_max)
+    w = min(max(w_raw * scale, -plant.omega_max), plant.omega_max)
     return Command(v, w, bool(reasons), ", ".join(reasons))
