@@ -19,6 +19,7 @@ Bounds and where they come from:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -141,3 +142,29 @@ def test_cli_writes_trajectory_metrics_and_plots(
     traj = read_trajectory(out / "trajectory.csv")
     assert traj.t[-1] == pytest.approx(12.0)
     assert main(["baseline", "no-such-scenario", "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize(
+    ("controller", "angle"), [("feedback_linearization", "wrapped"), ("polar", "sin")]
+)
+def test_paper_line_with_the_other_laws(controller: str, angle: str, tmp_path: Path) -> None:
+    """Law (9) (damped least squares at x = 0, joint scaling at the limits) and the smooth sin
+    variant of (11) also bring the V into the line within 10 s without contact (30 s run)."""
+    sc = load_scenario("paper-line")
+    robots = tuple(
+        dataclasses.replace(r, controller=controller, angle_feedback=angle)
+        if r.role == "follower"
+        else r
+        for r in sc.robots
+    )
+    sc = dataclasses.replace(sc, robots=robots)
+    run_baseline(sc, tmp_path, duration=29.0)
+    traj = read_trajectory(tmp_path / "trajectory.csv")
+    for robot in sc.followers:
+        e_b, e_d, _ = _errors(sc, traj, robot.name)
+        bad = np.nonzero(~_in_band(e_b, e_d))[0]
+        assert float(traj.t[bad[-1] + 1]) <= 10.0
+    p = traj.poses[:, :, :2]
+    for i in range(len(traj.names)):
+        for j in range(i):
+            assert np.hypot(*(p[i] - p[j]).T).min() >= 2.0 * sc.world.robot_radius
