@@ -18,6 +18,7 @@ from scripted_robot import ScriptedRobot
 
 from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
 from omniform.deploy.scenario import Scenario, load_scenario
+from omniform.wire import decode_truth
 from omniform.world_sim.node import STATS_FILE, TRAJECTORY_FILE, WorldStats, run
 from omniform.world_sim.trajectory import Trajectory, read_trajectory
 
@@ -36,8 +37,13 @@ def write_scenario(
     watchdog: float = 0.25,
     lockstep_timeout: float = 1.0,
     image: int = 32,
+    starts: list[tuple[float, float, float]] | None = None,
 ) -> Path:
-    """A small scenario: a leader at the origin, followers behind it."""
+    """A small scenario: a leader at the origin, followers behind it (or at ``starts``, in m and
+    degrees, leader first)."""
+    starts = starts or [(0.0, 0.0, 0.0)] + [
+        (-1.0 * (i + 1), 0.5 * (i + 1), 0.0) for i in range(followers)
+    ]
     lines = [
         "[world]",
         f'name = "{name}"',
@@ -54,7 +60,7 @@ def write_scenario(
         "[[robot]]",
         'name = "leader"',
         'role = "leader"',
-        "start = [0.0, 0.0, 0.0]",
+        f"start = {list(starts[0])}",
         "schedule = [[0.0, 0.5, 0.0]]",
     ]
     for i in range(followers):
@@ -63,7 +69,7 @@ def write_scenario(
             "[[robot]]",
             f'name = "f{i + 1}"',
             'role = "follower"',
-            f"start = [{-1.0 * (i + 1)}, {0.5 * (i + 1)}, 0.0]",
+            f"start = {list(starts[i + 1])}",
             f'follows = "{"leader" if i == 0 else f"f{i}"}"',
         ]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -364,6 +370,41 @@ def test_stop_request_ends_the_run_with_a_complete_file(
     tr: Trajectory = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
     assert tr.ticks[-1] == stats.ticks  # every tick plus the final poses
     assert got_done  # the final clock was published
+
+
+def test_a_collision_halts_both_robots_and_is_reported(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=1.0, starts=[(0.0, 0.0, 0.0), (-1.0, 0.0, 0.0)])
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.0, 0.0)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 1.0, 0.0)  # drives into the leader
+    truths: list[Any] = []
+    sub = rs.declare_subscriber(keys.truth, lambda s: truths.append(bytes(s.payload.to_bytes())))
+    try:
+        stats = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0).join()
+        time.sleep(0.2)
+    finally:
+        sub.undeclare()
+        leader.close()
+        f1.close()
+    r = sc.world.robot_radius
+    # gap 1 - t < 2 r first at tick floor((1 - 2 r) / dt) + 1
+    hit = math.floor((1.0 - 2 * r) / sc.world.dt) + 1
+    assert stats.collisions == [(hit, "leader", "f1")]
+    assert stats.halted == ["leader", "f1"]
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    f = tr.index("f1")
+    assert (tr.sources[:, hit:] == "halted").all()
+    assert (tr.sources[f, :hit] == "ok").all()
+    np.testing.assert_array_equal(tr.commands[:, hit:], 0.0)
+    assert tr.poses[f, hit, 0] == pytest.approx(-1.0 + hit * sc.world.dt, abs=2e-6)
+    np.testing.assert_array_equal(tr.poses[f, hit:, 0], tr.poses[f, hit, 0])
+    assert stats.robots["f1"].halted == sc.world.steps - hit
+    decoded = {t.tick: t for t in map(decode_truth, truths)}
+    assert decoded[hit].collisions == (("leader", "f1"),)
+    assert decoded[hit - 1].collisions == ()
 
 
 def test_bad_arguments_raise(sessions: tuple[Any, Any], tmp_path: Path) -> None:

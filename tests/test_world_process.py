@@ -99,43 +99,49 @@ def test_lockstep_world_process_frames_kinematics_and_determinism(
 ) -> None:
     files = []
     name = unique("proc")
-    sc_path = write_scenario(tmp_path / "s.toml", name, duration=1.0)
+    sc_path = write_scenario(tmp_path / "s.toml", name, duration=1.0, followers=2)
     K = 20
+    drive = {"leader": (0.4, 0.3), "f1": (0.3, -0.5), "f2": (0.2, 0.1)}
+    starts = {"leader": (0.0, 0.0, 0.0), "f1": (-1.0, 0.5, 0.0), "f2": (-2.0, 1.0, 0.0)}
     for run_i in range(2):
         out = tmp_path / f"run{run_i}"
         out.mkdir()
-        lead = spawn_robot(
-            group, router, name, "leader", "leader", out / "leader.json", "--v", "0.4",
-            "--omega", "0.3",
-        )  # fmt: skip
-        fol = spawn_robot(
-            group, router, name, "f1", "follower", out / "f1.json", "--v", "0.3", "--omega", "-0.5"
-        )
+        bots = {
+            robot: spawn_robot(
+                group, router, name, robot, "leader" if robot == "leader" else "follower",
+                out / f"{robot}.json", "--v", str(v), "--omega", str(om),
+            )
+            for robot, (v, om) in drive.items()
+        }  # fmt: skip
         world = spawn_world(group, router, sc_path, out)
         finish(world)
-        finish(lead)
-        finish(fol)
+        for p in bots.values():
+            finish(p)
         assert world.wait_for_line(r"done after 20 ticks", 1.0)
         files.append((out / "trajectory.csv").read_bytes())
-        rep_l = json.loads((out / "leader.json").read_text())
-        rep_f = json.loads((out / "f1.json").read_text())
-        # the follower got exactly its own frames, one per tick; the leader none
-        assert rep_f["frames"] == K
-        assert rep_f["frame_robots"] == ["f1"]
-        assert rep_f["foreign_frames"] == 0
-        assert rep_l["frames"] == 0
-        assert rep_l["wildcard_keys"] == {"f1": ["f1"]}
-        assert rep_l["done"] and rep_f["done"]
+        rep = {r: json.loads((out / f"{r}.json").read_text()) for r in drive}
+        # each follower got exactly its own frames, one per tick; the leader none
+        for f in ("f1", "f2"):
+            assert rep[f]["frames"] == K
+            assert rep[f]["frame_robots"] == [f]
+            assert rep[f]["foreign_frames"] == 0
+        assert rep["leader"]["frames"] == 0
+        # on every camera key, only frames of that key's robot
+        for r in drive:
+            assert rep[r]["wildcard_keys"] == {"f1": ["f1"], "f2": ["f2"]}
+            assert rep[r]["done"]
         stats = json.loads((out / "world_stats.json").read_text())
         assert stats["ticks"] == K
         assert stats["exit_reason"] == "done"
-        assert stats["robots"]["f1"]["missed"] == 0
-        assert stats["robots"]["leader"]["ok"] == K
+        assert stats["frames_published"] == 2 * K
+        for r in drive:
+            assert stats["robots"][r]["ok"] == K
     assert files[0] == files[1]
     tr = read_trajectory(tmp_path / "run0" / "trajectory.csv")
-    for robot, start, v, om in (("leader", (0.0, 0.0, 0.0), 0.4, 0.3),
-                                ("f1", (-1.0, 0.5, 0.0), 0.3, -0.5)):  # fmt: skip
-        np.testing.assert_allclose(tr.pose(robot)[K], arc(start, v, om, K * 0.05), atol=2e-6)
+    for robot, (v, om) in drive.items():
+        np.testing.assert_allclose(
+            tr.pose(robot)[K], arc(starts[robot], v, om, K * 0.05), atol=2e-6
+        )
         assert (tr.sources[tr.index(robot), :K] == "ok").all()
 
 
