@@ -120,7 +120,8 @@ def plot_separation(traj: Trajectory, sc: Scenario, path: Path) -> Path:
     for i, name in enumerate(traj.names):
         ax.plot(traj.t, near[i], lw=1.0, label=name)
     ax.axhline(2.0 * sc.world.robot_radius, color="r", lw=0.8, ls="--", label="collision")
-    ax.set_ylim(0.0, max(3.0, float(np.nanmin(near[:, 0])) if near.size else 3.0))
+    finite = near[np.isfinite(near)]
+    ax.set_ylim(0.0, min(10.0, max(3.0, 1.05 * float(finite.max()) if finite.size else 3.0)))
     _phase_lines(ax, sc)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("nearest robot (m)")
