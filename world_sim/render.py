@@ -264,6 +264,23 @@ class Renderer:
         gp = self._ground_xy(b)
         self.level_map = self._levels(ground)
         self._zbuf = np.full((H, W), np.inf, dtype=np.float32)
+        # per-pixel ray data for the robot bodies: horizontal unit direction, depth below the
+        # camera per metre of horizontal distance, horizontal distance at which the ray reaches
+        # the plane of the robot tops (inf above the horizon)
+        rh = np.sqrt(r2)
+        down = b[..., 2] < 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ux = np.where(rh > 0.0, b[..., 0] / np.where(rh > 0.0, rh, 1.0), 0.0)
+            uy = np.where(rh > 0.0, b[..., 1] / np.where(rh > 0.0, rh, 1.0), 0.0)
+            g_inv = np.where(down & (rh > 0.0), -b[..., 2] / np.where(rh > 0.0, rh, 1.0), 0.0)
+            g_inv = np.where(down & (rh == 0.0), 1e30, g_inv)
+            ht = cam.mount_height - self.robot_height
+            t_top = np.where(down, ht * rh / np.where(down, -b[..., 2], 1.0), np.inf)
+        self._dx = ux.astype(np.float32)
+        self._dy = uy.astype(np.float32)
+        self._g_inv = g_inv.astype(np.float32)
+        self._t_top = t_top.astype(np.float32)
+        self._not_self = ~selfm
 
         # pack the ground pixels level by level
         flat_level = self.level_map.ravel()
@@ -388,76 +405,98 @@ class Renderer:
             self._draw_robots(p, viewer, img, lab)
         return img, lab
 
-    def robot_bbox(self, rel: ArrayLike) -> tuple[int, int, int, int] | None:
-        """Image bounding box ``(v0, v1, u0, u1)`` (half-open) of a robot at camera-frame pose
-        ``rel`` ``(3,)``, or ``None`` if it is entirely outside the image."""
+    def robot_bboxes(self, rel: ArrayLike) -> list[tuple[int, int, int, int] | None]:
+        """Image bounding boxes ``(v0, v1, u0, u1)`` (half-open) of robots at camera-frame poses
+        ``rel`` ``(K, 3)``; ``None`` for a robot entirely outside the image.
+
+        The image of a body is bounded by the images of its two rim circles (vertical side
+        segments image to radial segments, the top disc to the inside of its rim's image), sampled
+        at ``_BBOX_SAMPLES`` points and padded by ``_BBOX_PAD`` pixels.
+        """
         cam = self.camera
-        r = np.asarray(rel, dtype=np.float64)
+        r = np.asarray(rel, dtype=np.float64).reshape(-1, 3)
         a = np.linspace(0.0, 2.0 * math.pi, _BBOX_SAMPLES, endpoint=False)
-        ring = np.stack(
-            [r[0] + self.robot_radius * np.cos(a), r[1] + self.robot_radius * np.sin(a)], axis=-1
-        )
-        pts = np.concatenate(
-            [
-                np.column_stack([ring, np.full(a.size, self._z_bottom)]),
-                np.column_stack([ring, np.full(a.size, self._z_top)]),
-            ]
-        )
-        xy, _ = project(pts, cam.xi)
-        if not np.all(np.isfinite(xy)):
-            return None
-        uv = cam.to_pixel(xy)
-        u0 = max(int(math.floor(uv[:, 0].min())) - _BBOX_PAD, 0)
-        u1 = min(int(math.ceil(uv[:, 0].max())) + _BBOX_PAD + 1, cam.width)
-        v0 = max(int(math.floor(uv[:, 1].min())) - _BBOX_PAD, 0)
-        v1 = min(int(math.ceil(uv[:, 1].max())) + _BBOX_PAD + 1, cam.height)
-        if u0 >= u1 or v0 >= v1:
-            return None
-        return v0, v1, u0, u1
+        X = r[:, 0:1] + self.robot_radius * np.cos(a)[None, :]
+        Y = r[:, 1:2] + self.robot_radius * np.sin(a)[None, :]
+        out: list[tuple[int, int, int, int] | None] = []
+        us, vs = [], []
+        for Z in (self._z_bottom, self._z_top):
+            lam = -Z + cam.xi * np.sqrt(X * X + Y * Y + Z * Z)  # > 0: bodies are below the camera
+            us.append(cam.cx + cam.focal_px * X / lam)
+            vs.append(cam.cy + cam.focal_px * Y / lam)
+        u = np.concatenate(us, axis=1)
+        v = np.concatenate(vs, axis=1)
+        umin, umax = np.floor(u.min(axis=1)), np.ceil(u.max(axis=1))
+        vmin, vmax = np.floor(v.min(axis=1)), np.ceil(v.max(axis=1))
+        for k in range(r.shape[0]):
+            u0 = max(int(umin[k]) - _BBOX_PAD, 0)
+            u1 = min(int(umax[k]) + _BBOX_PAD + 1, cam.width)
+            v0 = max(int(vmin[k]) - _BBOX_PAD, 0)
+            v1 = min(int(vmax[k]) + _BBOX_PAD + 1, cam.height)
+            out.append(None if (u0 >= u1 or v0 >= v1) else (v0, v1, u0, u1))
+        return out
 
     def _draw_robots(self, p: F64, viewer: int, img: U8, lab: I16 | None) -> None:
         import cv2
 
         rel = camera_frame_poses(p, viewer)
         jobs: list[tuple[int, tuple[slice, slice]]] = []
+        boxes = self.robot_bboxes(rel)
         for k in range(p.shape[0]):
-            if k == viewer:
-                continue
-            box = self.robot_bbox(rel[k])
-            if box is None:
+            box = boxes[k]
+            if k == viewer or box is None:
                 continue
             sl = (slice(box[0], box[1]), slice(box[2], box[3]))
             self._zbuf[sl] = np.inf
             jobs.append((k, sl))
         h = self.camera.mount_height
+        ht = h - self.robot_height
         R = self.robot_radius
         for k, sl in jobs:
             cx, cy, dth = (float(t) for t in rel[k])
-            bx, by, bz = self._bx[sl], self._by[sl], self._bz[sl]
-            lam, on_top = cylinder_entry(bx, by, bz, (cx, cy), R, self._z_bottom, self._z_top)
+            dx, dy = self._dx[sl], self._dy[sl]
+            t_top = self._t_top[sl]
+            c2 = cx * cx + cy * cy - R * R
+            # horizontal distance along the ray's azimuth to the side (entry root), its depth
+            dc = dx * np.float32(cx) + dy * np.float32(cy)
+            with np.errstate(invalid="ignore"):
+                t_side = dc - np.sqrt(dc * dc - np.float32(c2))
+            depth_side = t_side * self._g_inv[sl]
+            ok_side = (depth_side >= ht) & (depth_side <= h)  # NaN (no root) compares False
+            # the top disc, reached at horizontal distance t_top (inf for rays above horizon)
+            ok_top = t_top * (t_top - 2.0 * dc) + np.float32(c2) <= 0.0
+            depth = np.where(ok_top, np.float32(ht), depth_side)
             zb = self._zbuf[sl]
-            hit = (lam < zb) & ~self.self_mask[sl]
+            hit = (ok_top | ok_side) & self._not_self[sl] & (depth < zb)
             if not hit.any():
                 continue
-            lam0 = np.where(hit, lam, np.float32(0.0))
-            qx = lam0 * bx - np.float32(cx)
-            qy = lam0 * by - np.float32(cy)
-            qz = lam0 * bz
+            top = ok_top[hit]
+            dep = depth[hit]
+            tt = np.where(top, t_top[hit], t_side[hit])
+            hx = tt * dx[hit] - np.float32(cx)
+            hy = tt * dy[hit] - np.float32(cy)
+            cd, sd = np.float32(math.cos(dth)), np.float32(math.sin(dth))
+            xb = cd * hx + sd * hy
+            yb = cd * hy - sd * hx
             tex = self._robot_texture(k)
-            cd, sd = math.cos(dth), math.sin(dth)
-            xb = np.float32(cd) * qx + np.float32(sd) * qy
-            yb = np.float32(-sd) * qx + np.float32(cd) * qy
             tcol, trow = tex.top_coords(xb, yb)
-            scol, srow = tex.side_coords(np.arctan2(yb, xb), qz + np.float32(h))
-            mapx = np.where(on_top, tcol, scol)
-            mapy = np.where(on_top, trow, srow)
-            patch = cv2.remap(
-                tex.atlas, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-            )
-            np.copyto(img[sl], patch, where=hit)
-            np.copyto(zb, lam, where=hit)
+            scol, srow = tex.side_coords(np.arctan2(yb, xb), np.float32(h) - dep)
+            n = int(top.size)
+            rows = -(-n // _ROW)
+            mp = np.zeros((rows * _ROW, 2), dtype=np.float32)
+            mp[:n, 0] = np.where(top, tcol, scol)
+            mp[:n, 1] = np.where(top, trow, srow)
+            vals = cv2.remap(
+                tex.atlas,
+                mp.reshape(rows, _ROW, 2),
+                None,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            ).reshape(-1)[:n]
+            img[sl][hit] = vals
+            zb[hit] = dep
             if lab is not None:
-                np.copyto(lab[sl], np.int16(k), where=hit)
+                lab[sl][hit] = k
 
     def _robot_texture(self, k: int) -> RobotTexture:
         return robot_texture(self.seed, k, self.robot_radius, self.robot_height)

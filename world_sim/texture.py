@@ -204,11 +204,13 @@ class RobotTexture:
     pad: int
 
     def side_coords(self, azimuth: ArrayLike, z: ArrayLike) -> tuple[F32, F32]:
-        """Atlas ``(col, row)`` of side points at body-frame azimuth (rad), height z (m)."""
-        a = np.mod(np.asarray(azimuth, dtype=np.float32), np.float32(2.0 * math.pi))
-        col = self.pad + a * np.float32(self.side_w / (2.0 * math.pi)) - np.float32(0.5)
-        row = np.asarray(z, dtype=np.float32) * np.float32(self.side_h / self.height) - 0.5
-        row = np.clip(row, 0.0, self.side_h - 1.0) + np.float32(self.side_row0)
+        """Atlas ``(col, row)`` of side points at body-frame azimuth (rad, in ``[-pi, pi]`` as
+        from ``arctan2``, or ``[0, 2 pi)``) and height ``z`` above the ground (m)."""
+        a = np.asarray(azimuth, dtype=np.float32)
+        col = a * np.float32(self.side_w / (2.0 * math.pi)) + np.float32(self.pad - 0.5)
+        col = np.where(a < 0.0, col + np.float32(self.side_w), col)
+        row = np.asarray(z, dtype=np.float32) * np.float32(self.side_h / self.height)
+        row = np.clip(row - np.float32(0.5), 0.0, self.side_h - 1.0) + np.float32(self.side_row0)
         return col.astype(np.float32), row.astype(np.float32)
 
     def top_coords(self, xb: ArrayLike, yb: ArrayLike) -> tuple[F32, F32]:
