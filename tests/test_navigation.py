@@ -178,3 +178,25 @@ def test_leader_driving_at_the_follower_is_avoided() -> None:
         follower = step(follower, (cmd.v, cmd.omega), dt)
         assert math.hypot(*(leader[:2] - follower[:2])) > 0.3
     assert min(r_seen) >= G.r_min
+
+
+@pytest.mark.parametrize("avoidance", [True, False])
+def test_navigation_function_is_what_keeps_a_fast_leader_out(avoidance: bool) -> None:
+    """No feed-forward (d = 0), the leader drives straight at the follower at 1.2 m/s (below
+    v_max = 1.5). The linear radial feedback k1 e_r of (11) settles where its backing speed
+    equals 1.2 m/s, i.e. at lambda/(1 - rho r^2) k1 e_r = -1.2, which lies inside r_min; the
+    navigation function's barrier reaches v_max before r_min and keeps r >= r_min."""
+    ctl = PolarController(dataclasses.replace(G, avoidance=avoidance), PLANT)
+    follower = np.zeros(3)
+    leader = np.array([0.99, 0.0, math.pi])
+    r_seen = []
+    for _ in range(200):
+        xy = _leader_image(leader, follower)
+        r_seen.append(float(to_polar(xy)[0]))
+        cmd = ctl.command(xy, np.zeros(2), 0.05)
+        leader = step(leader, (1.2, 0.0), 0.05)
+        follower = step(follower, (cmd.v, cmd.omega), 0.05)
+    if avoidance:
+        assert min(r_seen) >= G.r_min
+    else:
+        assert min(r_seen) < G.r_min
