@@ -66,7 +66,9 @@ class PolarController:
         out = polar_law(xy, d, self.gains, self.plant, self.integral)
         self.last = out
         if self.gains.ki > 0.0 and math.isfinite(out.e_r) and dt > 0.0:
-            pushing = out.v_saturated and (out.e_r * out.command.v > 0.0)
+            # the radial command s = k1 e_r + ki I + d_r has the sign of v cos(alpha); with v
+            # saturated, integrating an e_r of that sign would only wind the integral up
+            pushing = out.v_saturated and (out.e_r * out.command.v * math.cos(out.alpha) > 0.0)
             if not pushing:
                 lim = self.gains.integral_limit
                 self.integral = min(max(self.integral + out.e_r * dt, -lim), lim)

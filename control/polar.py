@@ -61,8 +61,7 @@ class PolarOutput:
     Attributes:
         command: the limited command.
         r, alpha: the leader's polar image position (alpha in (-pi, pi]); NaN for invalid input.
-        e_r, e_alpha: ``r - r_d`` and the wrapped (or raw, for the sin variant also wrapped)
-            bearing error.
+        e_r, e_alpha: ``r - r_d`` and the bearing error ``wrap(alpha - alpha_d)`` in (-pi, pi].
         v_saturated: the speed hit ``v_max`` (used for anti-windup).
         d_polar: the feed-forward in polar form ``(d_r, d_alpha)`` used.
     """

@@ -398,3 +398,13 @@ def test_make_controller_from_scenario() -> None:
     assert isinstance(make_controller(fl, sc.world), FeedbackLinearizationController)
     with pytest.raises(ControllerError):
         make_controller(sc.leaders[0], sc.world)
+
+
+def test_anti_windup_with_the_leader_behind() -> None:
+    """Leader far behind (alpha = pi, cos < 0): the follower reverses at -v_max towards it; the
+    integral of the (positive) e_r must not grow while the speed is saturated."""
+    ctl = PolarController(dataclasses.replace(PAPER, ki=1.0), PAPER_PLANT)
+    for _ in range(100):
+        cmd = ctl.command(np.array([-0.88, 0.0]), np.zeros(2), 0.05)
+        assert cmd.v == -PAPER_PLANT.v_max
+    assert ctl.integral == 0.0
