@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from omniform.perception import camera as cm
 from omniform.world_sim.render import (
@@ -353,3 +355,63 @@ def test_bad_input_is_rejected_clearly() -> None:
         body_centroid(cam, np.zeros((2, 3)), 0, 0, R_BODY, H_BODY)
     rel = camera_frame_poses(np.array([[1.0, 2.0, math.pi / 2], [1.0, 3.0, 0.0]]), 0)
     np.testing.assert_allclose(rel[1], [1.0, 0.0, -math.pi / 2], atol=1e-12)
+
+
+@settings(max_examples=30)
+@given(
+    xi=st.sampled_from(XIS),
+    d1=st.floats(0.32, 3.0),
+    b1=st.floats(-math.pi, math.pi),
+    d2=st.floats(0.32, 3.0),
+    b2=st.floats(-math.pi, math.pi),
+    th=st.floats(-math.pi, math.pi),
+)
+def test_labels_match_an_independent_ray_cast(
+    xi: float, d1: float, b1: float, d2: float, b2: float, th: float
+) -> None:
+    """Robot labels equal a brute-force ray cast with :func:`cylinder_entry` on every pixel
+    (nearest body wins, own body disc excluded), whatever the placement (bodies may overlap)."""
+    r = renderer(xi, 128)
+    cam = r.camera
+    v = np.array([0.4, -0.2, th])
+    poses = np.array([v, place(v, d1, b1, 0.0), place(v, d2, b2, 1.0)])
+    _, lab = r.render(poses, 0, labels=True)
+    assert lab is not None
+    vv, uu = np.mgrid[0 : cam.height, 0 : cam.width]
+    xy = cam.to_calibrated(np.stack([uu.ravel(), vv.ravel()], axis=-1).astype(float))
+    b = cm.lift(xy, xi)
+    rel = camera_frame_poses(poses, 0)
+    lams = np.stack(
+        [
+            cylinder_entry(
+                b[:, 0],
+                b[:, 1],
+                b[:, 2],
+                (rel[k, 0], rel[k, 1]),
+                R_BODY,
+                -H_MOUNT,
+                -(H_MOUNT - H_BODY),
+            )[0]
+            for k in (1, 2)
+        ]
+    )
+    expect = np.where(np.isfinite(lams.min(axis=0)), 1 + np.argmin(lams, axis=0), -1)
+    got = lab.ravel()
+    robot_px = got >= 0
+    free = r.labels_template.ravel() == LABEL_GROUND
+    # identical up to rays grazing a rim (float32 vs float64 arithmetic)
+    mismatch = (np.where(robot_px, got, -1) != np.where(free, expect, -1)).sum()
+    assert mismatch <= 2
+    if xi == 0.0:
+        assert not np.any(lab == LABEL_SKY)  # a perspective camera has no horizon
+
+
+def test_non_square_image() -> None:
+    cam = cm.CameraModel.for_image(0.8, 320, 240, H_MOUNT)
+    r = Renderer(cam, R_BODY, H_BODY, 1)
+    poses = np.array([VIEWER, place(VIEWER, 0.9, 0.4, 0.0)])
+    img, lab = r.render(poses, 0, labels=True)
+    assert img.shape == (240, 320) and lab is not None and lab.shape == (240, 320)
+    got, _ = label_centroid(lab, 1)
+    pred = body_centroid(cam, poses, 0, 1, R_BODY, H_BODY)
+    assert np.hypot(*(got - pred.uv)) < 1.0
