@@ -415,3 +415,69 @@ def test_non_square_image() -> None:
     got, _ = label_centroid(lab, 1)
     pred = body_centroid(cam, poses, 0, 1, R_BODY, H_BODY)
     assert np.hypot(*(got - pred.uv)) < 1.0
+
+
+@pytest.mark.parametrize("xi", [0.0, 0.8, 1.0])
+def test_klt_flow_matches_the_camera_model(xi: float) -> None:
+    """Pyramidal Lucas-Kanade tracks between two rendered frames move as the camera model
+    predicts: ground corners as the static ground points they image (viewer moved and turned),
+    robot corners as the body-fixed points they image (the robot moved too)."""
+    import cv2
+
+    r = renderer(xi)
+    cam = r.camera
+    v1 = np.array([1.0, 2.0, 0.3])
+    v2 = v1 + np.array([0.02 * math.cos(0.3), 0.02 * math.sin(0.3), 0.015])
+    rob1 = place(v1, 1.0, 0.5, 0.2)
+    rob2 = rob1 + np.array([0.015, -0.01, 0.03])
+    p1, p2 = np.array([v1, rob1]), np.array([v2, rob2])
+    i1, l1 = r.render(p1, 0, labels=True)
+    i2, _ = r.render(p2, 0)
+    assert l1 is not None
+    pts = cv2.goodFeaturesToTrack(i1, 800, 0.01, 6).reshape(-1, 2).astype(np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 0.001)
+    nxt, status, _ = cv2.calcOpticalFlowPyrLK(
+        i1, i2, pts, None, winSize=(15, 15), maxLevel=2, criteria=crit
+    )
+    ok = status.ravel() == 1
+    lab = l1[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
+    xy = cam.to_calibrated(pts.astype(np.float64))
+
+    def to_frame(pose: np.ndarray, wx: np.ndarray, wy: np.ndarray) -> tuple[np.ndarray, ...]:
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        dx, dy = wx - pose[0], wy - pose[1]
+        return c * dx + s * dy, -s * dx + c * dy
+
+    # ground: back-project through frame 1, re-project into frame 2
+    g = cm.ground_point(xy, cam)
+    c1, s1 = math.cos(v1[2]), math.sin(v1[2])
+    gx, gy = to_frame(v2, v1[0] + c1 * g[:, 0] - s1 * g[:, 1], v1[1] + s1 * g[:, 0] + c1 * g[:, 1])
+    pred = cam.to_pixel(cm.project(np.stack([gx, gy, np.full_like(gx, -H_MOUNT)], -1), xi)[0])
+    m = ok & (lab == LABEL_GROUND)
+    rad = np.hypot(xy[:, 0], xy[:, 1])
+    if xi > 0.0:
+        m &= rad < 0.85 / xi  # the strongly minified ring tracks poorly (as with a real camera)
+    err = np.linalg.norm(nxt[m] - pred[m], axis=1)
+    assert m.sum() > 300
+    assert np.median(err) < 0.15
+    # robot: back-project onto the body in frame 1, move with the robot, project in frame 2
+    b = cm.lift(xy, xi)
+    rel1, rel2 = camera_frame_poses(p1, 0)[1], camera_frame_poses(p2, 0)[1]
+    lam, _ = cylinder_entry(
+        b[:, 0], b[:, 1], b[:, 2], (rel1[0], rel1[1]), R_BODY, -H_MOUNT, -(H_MOUNT - H_BODY)
+    )
+    mr = ok & (lab == 1) & np.isfinite(lam)
+    q = b[mr] * lam[mr, None]
+    hx, hy = q[:, 0] - rel1[0], q[:, 1] - rel1[1]
+    c, s = math.cos(rel2[2] - rel1[2]), math.sin(rel2[2] - rel1[2])
+    q2 = np.stack([rel2[0] + c * hx - s * hy, rel2[1] + s * hx + c * hy, q[:, 2]], -1)
+    err_r = np.linalg.norm(nxt[mr] - cam.to_pixel(cm.project(q2, xi)[0]), axis=1)
+    assert mr.sum() >= 10
+    assert np.median(err_r) < 0.35
+    # and the robot's flow is not the ground's: predicting it as ground would be far off
+    g_r = cm.ground_point(xy[mr], cam)
+    gx, gy = to_frame(
+        v2, v1[0] + c1 * g_r[:, 0] - s1 * g_r[:, 1], v1[1] + s1 * g_r[:, 0] + c1 * g_r[:, 1]
+    )
+    as_ground = cam.to_pixel(cm.project(np.stack([gx, gy, np.full_like(gx, -H_MOUNT)], -1), xi)[0])
+    assert np.median(np.linalg.norm(nxt[mr] - as_ground, axis=1)) > 3.0 * np.median(err_r)
