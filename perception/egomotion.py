@@ -82,13 +82,26 @@ def _weighted_solve(
     """Weighted LS of ``f_i = H_i u`` over points: ``H (N,2,2)``, ``f (N,2)``, ``w (N,)``.
 
     Returns ``(u (2,), normal matrix (2,2))`` or None if the normal matrix is singular."""
-    A = np.einsum("n,nki,nkj->ij", w, H, H)
-    b = np.einsum("n,nki,nk->i", w, H, f)
-    # relative conditioning check: a rank-1 normal matrix (e.g. every point on x = 0) is singular
-    tr = float(np.trace(A))
-    if not math.isfinite(tr) or tr <= 0.0 or abs(np.linalg.det(A)) <= 1e-12 * tr * tr:
+    h00, h01, h10, h11 = H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1]
+    a00 = float(np.dot(w, h00 * h00 + h10 * h10))
+    a01 = float(np.dot(w, h00 * h01 + h10 * h11))
+    a11 = float(np.dot(w, h01 * h01 + h11 * h11))
+    b0 = float(np.dot(w, h00 * f[:, 0] + h10 * f[:, 1]))
+    b1 = float(np.dot(w, h01 * f[:, 0] + h11 * f[:, 1]))
+    tr = a00 + a11
+    det = a00 * a11 - a01 * a01
+    # relative conditioning check: a rank-1 normal matrix (e.g. one pixel on x = 0) is singular
+    if not math.isfinite(tr) or tr <= 0.0 or abs(det) <= 1e-12 * tr * tr:
         return None
-    return np.linalg.solve(A, b), A
+    u = np.array([(a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det])
+    return u, np.array([[a00, a01], [a01, a11]])
+
+
+def _residuals(H: FloatArray, f: FloatArray, u: FloatArray) -> FloatArray:
+    """``|f_i - H_i u|`` ``(N,)``."""
+    r0 = f[:, 0] - H[:, 0, 0] * u[0] - H[:, 0, 1] * u[1]
+    r1 = f[:, 1] - H[:, 1, 0] * u[0] - H[:, 1, 1] * u[1]
+    return np.asarray(np.sqrt(r0 * r0 + r1 * r1))
 
 
 def _mad_sigma(res: FloatArray) -> float:
@@ -107,7 +120,7 @@ def estimate_ego_motion(
     *,
     method: str = "huber",
     huber_k: float = 1.5,
-    iterations: int = 8,
+    iterations: int = 5,
     sigma_floor: float = 1e-6,
     ransac_iters: int = 64,
     ransac_threshold: float | None = None,
@@ -157,12 +170,12 @@ def estimate_ego_motion(
     sigma = 0.0
     if method in ("huber", "ransac"):
         for _ in range(max(1, iterations)):
-            res = np.linalg.norm(fo - np.einsum("nij,j->ni", H, u), axis=1)
+            res = _residuals(H, fo, u)
             sigma = max(_mad_sigma(res), sigma_floor)
             c = huber_k * sigma
             w = np.where(res <= c, 1.0, c / np.maximum(res, 1e-300))
             u_new, A = fit(w)
-            converged = np.allclose(u_new, u, rtol=1e-9, atol=1e-12)
+            converged = bool(np.all(np.abs(u_new - u) <= 1e-9 * np.abs(u) + 1e-12))
             u = u_new
             if converged:
                 break
@@ -177,7 +190,7 @@ def estimate_ego_motion(
             if abs(np.linalg.det(Hi)) < 1e-9:
                 continue
             ui = np.linalg.solve(Hi, fo[i])
-            res = np.linalg.norm(fo - np.einsum("nij,j->ni", H, ui), axis=1)
+            res = _residuals(H, fo, ui)
             mask = res <= thr
             cnt = int(mask.sum())
             if cnt > best_count:
@@ -190,16 +203,16 @@ def estimate_ego_motion(
                 w = np.ones(n_ok)
                 u, A = fit(w)
         for _ in range(max(1, iterations)):
-            res = np.linalg.norm(fo - np.einsum("nij,j->ni", H, u), axis=1)
+            res = _residuals(H, fo, u)
             sigma = max(_mad_sigma(res[w > 0]) if np.any(w > 0) else _mad_sigma(res), sigma_floor)
             c = huber_k * sigma
             w = np.where(res <= c, 1.0, c / np.maximum(res, 1e-300)) * (res <= 3.0 * thr)
             u_new, A = fit(w)
-            converged = np.allclose(u_new, u, rtol=1e-9, atol=1e-12)
+            converged = bool(np.all(np.abs(u_new - u) <= 1e-9 * np.abs(u) + 1e-12))
             u = u_new
             if converged:
                 break
-    res = np.linalg.norm(fo - np.einsum("nij,j->ni", H, u), axis=1)
+    res = _residuals(H, fo, u)
     if method == "lsq":
         dof = max(2 * n_ok - 2, 1)
         sigma = math.sqrt(float(np.sum(res * res)) / dof)

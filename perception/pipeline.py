@@ -6,24 +6,57 @@ Public interface (interface 4 of the brief)::
     est = perc.process_image(image_u8_hw, t)      # rendered "mono8" frames (KLT tracking)
     est = perc.process_features(ids, uv, t)       # "features" frames (ids + pixels given)
 
-``est`` is a frozen :class:`LeaderEstimate`. It is work in progress until the segmentation and
-the leader track land in this module (see the module docstrings of tracking / segmentation /
-leader_track).
+``est`` is a frozen :class:`LeaderEstimate`; ``perc.last`` holds the frame's
+:class:`FrameDiagnostics` (labels, groups). Stages: ``tracking`` (KLT or given features, masks,
+the window), ``segmentation`` (paper baseline or robust), ``egomotion`` (13)-(14),
+``leader_track`` (reference-point correction and the Kalman filter).
 """
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from omniform.deploy.scenario import RobotSpec, Scenario, WorldSpec
-from omniform.perception.camera import CameraModel
+from omniform.perception.camera import (
+    CameraModel,
+    interaction_matrix,
+    polar_to_cartesian,
+    project,
+    to_polar,
+)
+from omniform.perception.egomotion import EgoMotionError, estimate_ego_motion, feedforward_polar
+from omniform.perception.leader_track import BodyModel, LeaderTrack, TrackParams
+from omniform.perception.segmentation import (
+    METHODS,
+    SegmentationError,
+    segment_ground_motion,
+    segment_paper,
+)
+from omniform.perception.tracking import (
+    KLTTracker,
+    TrackHistory,
+    TrackingError,
+    in_view,
+    view_radii,
+)
+from omniform.robots.unicycle import relative_pose
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["FollowerPerception", "LeaderEstimate", "PerceptionConfig", "PerceptionError"]
+__all__ = [
+    "FollowerPerception",
+    "FrameDiagnostics",
+    "GroupInfo",
+    "LeaderEstimate",
+    "PerceptionConfig",
+    "PerceptionError",
+]
 
 
 class PerceptionError(ValueError):
@@ -51,6 +84,11 @@ class PerceptionConfig:
         accel_noise: process noise of the leader track (calibrated units / s^2, 1 sigma).
         reacquire: after a loss, re-initialise on the group nearest the desired position.
         self_mask_margin_px: margin added to the disc that masks the robot's own body.
+        velocity_frames: L, the last frames over which image velocities and u_f are taken
+            (u_f is estimated for each of the L - 1 steps; the reported u_f is the last one).
+        reference: how a group's reference point is found, ``"midrange"`` (silhouette
+            extremes, density-free) or ``"centroid"`` (centroid through the density table).
+        reference_bias_px: model allowance in the reference point's measurement noise.
     """
 
     window: int = 10
@@ -68,6 +106,9 @@ class PerceptionConfig:
     accel_noise: float = 1.5
     reacquire: bool = False
     self_mask_margin_px: float = 4.0
+    velocity_frames: int = 4
+    reference: str = "midrange"
+    reference_bias_px: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -100,8 +141,44 @@ class LeaderEstimate:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class GroupInfo:
+    """One moving group of a frame: ``label`` in the segmentation, ``n_tracks``, its centroid
+    ``(2,)`` (calibrated) and ``centroid_polar`` ``(r, alpha)``, the corrected ``reference``
+    point ``(2,)``, the ``mean_flow`` ``(2,)`` of its tracks (calibrated / s), the measured
+    feed-forward ``d`` ``(2,)`` at the reference point."""
+
+    label: int
+    n_tracks: int
+    centroid: FloatArray
+    centroid_polar: FloatArray
+    reference: FloatArray
+    mean_flow: FloatArray
+    d: FloatArray
+
+
+@dataclass(frozen=True)
+class FrameDiagnostics:
+    """Everything a frame produced, for benchmarks and telemetry: track ids ``(n,)`` and their
+    labels ``(n,)`` (0 = background), the groups, the index of the group associated with the
+    leader (``-1``: none), the segmentation's number of motions."""
+
+    ids: NDArray[np.int64]
+    labels: NDArray[np.int64]
+    groups: tuple[GroupInfo, ...]
+    chosen: int
+    n_motions: int
+
+
 class FollowerPerception:
-    """Stateful per-follower perception (see the module docstring)."""
+    """Stateful per-follower perception: tracks -> segmentation -> u_f, groups -> leader track.
+
+    Per frame: the tracks of the last ``window + 1`` frames are segmented (``config.method``);
+    ``u_f`` is estimated from the background tracks' last-step image velocities by (13) (Huber
+    IRLS); each moving group yields its centroid, the reference point corrected with the
+    :class:`BodyModel`, its mean flow, and the feed-forward (14) at the reference point; the
+    leader track associates one group by its Mahalanobis gate and filters ``(x, y, d)``.
+    """
 
     def __init__(
         self,
@@ -117,11 +194,34 @@ class FollowerPerception:
         scenario (the follower knows where its leader starts relative to itself); without it the
         track starts on the moving group nearest the desired position. :meth:`from_scenario`
         fills it in."""
-        self.leader_start = leader_start
+        cfg = config if config is not None else PerceptionConfig()
+        if cfg.method not in METHODS:
+            raise PerceptionError(f"config.method={cfg.method!r} must be one of {METHODS}")
+        if int(cfg.window) != cfg.window or cfg.window < 2:
+            raise PerceptionError(f"config.window={cfg.window!r} must be an integer >= 2")
         self.camera = camera
         self.world = world
         self.robot = robot
-        self.config = config if config is not None else PerceptionConfig()
+        self.config = cfg
+        self.leader_start = leader_start
+        self.ref_depth = float(world.reference_depth)
+        self.r_in_px, self.r_out_px = view_radii(
+            camera,
+            world.robot_radius,
+            world.robot_height,
+            cfg.self_mask_margin_px,
+            border_px=cfg.lk_win / 2 + 2,
+        )
+        self._bodies: dict[str, BodyModel] = {}
+        self.params = TrackParams(
+            gate_chi2=cfg.gate_chi2, lost_after=cfg.lost_after, accel_noise=cfg.accel_noise
+        )
+        self.history = TrackHistory(camera, cfg.window)
+        self._klt: KLTTracker | None = None
+        self.track: LeaderTrack | None = None
+        self._t_first: float | None = None
+        self.last: FrameDiagnostics | None = None
+        self._u_f = np.zeros(2)
 
     @classmethod
     def from_scenario(
@@ -143,12 +243,225 @@ class FollowerPerception:
         leader = scenario.robot(robot.follows)
         return cls(cam, w, robot, config, leader_start=leader.start)
 
+    # ------------------------------------------------------------------------------------------
+    def body(self, density: str) -> BodyModel:
+        """The body model for ``"surface"`` (features) or ``"image"`` (rendered) track densities."""
+        if density not in self._bodies:
+            self._bodies[density] = BodyModel.build(
+                self.camera.xi,
+                self.camera.mount_height,
+                self.world.robot_radius,
+                self.world.robot_height,
+                density=density,
+            )
+        return self._bodies[density]
+
+    def initial_position(self) -> FloatArray | None:
+        """Calibrated image of the leader's reference point at the scenario's start poses."""
+        if self.leader_start is None:
+            return None
+        rel = relative_pose(self.leader_start, self.robot.start)
+        xy, _ = project(np.array([[rel[0], rel[1], -self.ref_depth]]), self.camera.xi)
+        if not np.all(np.isfinite(xy)):
+            return None
+        return np.asarray(xy[0])
+
+    def reset(self) -> None:
+        self.history.clear()
+        if self._klt is not None:
+            self._klt.reset()
+        self.track = None
+        self._t_first = None
+        self.last = None
+
+    # ------------------------------------------------------------------------------------------
     def process_image(self, image: NDArray[np.uint8], t: float) -> LeaderEstimate:
-        """One rendered ``(H, W) uint8`` frame at time ``t``."""
-        raise NotImplementedError("lands with perception/tracking.py")
+        """One rendered ``(H, W) uint8`` frame at time ``t`` (KLT tracking)."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        if self._klt is None:
+            self._klt = KLTTracker(
+                self.camera,
+                self.r_in_px,
+                self.r_out_px,
+                max_tracks=cfg.max_tracks,
+                min_distance_px=cfg.min_track_distance_px,
+                quality_level=cfg.quality_level,
+                lk_win=cfg.lk_win,
+                lk_levels=cfg.lk_levels,
+                fb_threshold_px=cfg.fb_threshold_px,
+            )
+        try:
+            ids, uv = self._klt.track(image)
+        except TrackingError as exc:
+            raise PerceptionError(str(exc)) from exc
+        return self._process(ids, uv, t, "image", time.perf_counter() - t0)
 
     def process_features(
         self, ids: NDArray[np.int32], uv: NDArray[np.float32], t: float
     ) -> LeaderEstimate:
         """One ``features`` frame: ``ids (M,)`` stable across frames, ``uv (M, 2)`` pixels."""
-        raise NotImplementedError("lands with perception/segmentation.py")
+        t0 = time.perf_counter()
+        i = np.asarray(ids)
+        p = np.asarray(uv, dtype=np.float64)
+        if i.ndim != 1 or p.shape != (i.shape[0], 2):
+            raise PerceptionError(f"ids (M,) and uv (M, 2) expected, got {i.shape}, {p.shape}")
+        keep = in_view(p, self.camera, self.r_in_px, self.r_out_px)
+        return self._process(i[keep], p[keep], t, "surface", time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------------------------------
+    def _process(
+        self, ids: NDArray[Any], uv: FloatArray, t: float, density: str, t_track: float
+    ) -> LeaderEstimate:
+        cfg = self.config
+        cam = self.camera
+        timings = {"track": t_track}
+        if not math.isfinite(t):
+            raise PerceptionError(f"t={t!r} must be finite")
+        try:
+            self.history.push(ids, uv, t)
+        except TrackingError as exc:
+            raise PerceptionError(str(exc)) from exc
+        if self._t_first is None:
+            self._t_first = float(t)
+        win = self.history.window()
+        body = self.body(density)
+        sigma = cfg.pixel_noise / cam.focal_px
+        n = len(win.ids)
+        F = win.n_frames
+
+        # --- segmentation
+        ts = time.perf_counter()
+        labels = np.zeros(n, dtype=np.int64)
+        n_motions = 1 if n else 0
+        if F >= 2 and n >= 3:
+            try:
+                if cfg.method == "paper":
+                    seg = segment_paper(win.W)
+                else:
+                    seg = segment_ground_motion(
+                        win.positions,
+                        cam.xi,
+                        cam.mount_height,
+                        noise=sigma,
+                        extent=body.extent_at,
+                        times=win.times,
+                        min_group=cfg.min_group_tracks,
+                    )
+                labels, n_motions = seg.labels, seg.n_motions
+            except SegmentationError:
+                labels = np.zeros(n, dtype=np.int64)
+        timings["segment"] = time.perf_counter() - ts
+
+        # --- ego-motion (13) from the background, for each of the last L - 1 steps
+        te = time.perf_counter()
+        L = min(F, cfg.velocity_frames)
+        u_steps: list[FloatArray] = []
+        bg = labels == 0
+        if F >= 2 and int(bg.sum()) >= 3:
+            Pb = win.positions[bg]
+            for j in range(F - L + 1, F):
+                dt_j = float(win.times[j] - win.times[j - 1])
+                flow = (Pb[:, j, :] - Pb[:, j - 1, :]) / dt_j
+                mid = 0.5 * (Pb[:, j, :] + Pb[:, j - 1, :])
+                try:
+                    ego = estimate_ego_motion(
+                        mid,
+                        flow,
+                        cam.xi,
+                        -cam.mount_height,
+                        method="huber",
+                        sigma_floor=max(sigma, 1e-6) / dt_j,
+                    )
+                    u_steps.append(ego.u_f)
+                except EgoMotionError:
+                    continue
+        u_f = u_steps[-1] if u_steps else self._u_f
+        u_mean = np.mean(u_steps, axis=0) if u_steps else u_f
+        self._u_f = u_f
+        # --- groups: centroid, reference point, mean flow, measured d (14)
+        groups: list[GroupInfo] = []
+        z_list: list[FloatArray] = []
+        r_list: list[FloatArray] = []
+        tl = win.times[F - L :] if F >= 2 else win.times
+        tc = tl - tl.mean()
+        stt = float(np.sum(tc * tc))
+        for g in range(1, int(labels.max(initial=0)) + 1):
+            m = labels == g
+            cnt = int(m.sum())
+            if cnt == 0:
+                continue
+            Pg = win.positions[m]  # (cnt, F, 2)
+            c = Pg[:, -1, :].mean(axis=0)
+            if cfg.reference == "midrange":
+                refs = body.reference_midrange(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))
+            else:
+                refs = body.reference(Pg[:, F - L :, :].mean(axis=0))
+            ref = refs[-1]
+            if F >= 2 and stt > 0:
+                v_ref = np.einsum("f,fk->k", tc, refs) / stt
+                mf = np.einsum("f,nfk->k", tc, Pg[:, F - L :, :]) / stt / cnt
+            else:
+                v_ref = np.zeros(2)
+                mf = np.zeros(2)
+            Hl = interaction_matrix(refs.mean(axis=0), cam.xi, -self.ref_depth)
+            d = v_ref - Hl @ u_mean
+            groups.append(GroupInfo(g, cnt, c, to_polar(c), ref, mf, d))
+            # measurement noise: the reference point of one frame has about the pixel noise
+            # (two extreme tracks) plus a model allowance; its L-frame slope is the velocity
+            var_p = sigma**2 + (cfg.reference_bias_px / cam.focal_px) ** 2
+            var_d = 2.0 * sigma**2 / max(stt, 1e-12) + (0.1 * float(np.linalg.norm(d))) ** 2
+            var_d += (0.02 * float(np.linalg.norm(Hl @ u_mean))) ** 2
+            z_list.append(np.concatenate([ref, d]))
+            r_list.append(np.diag([var_p, var_p, var_d, var_d]))
+        timings["ego"] = time.perf_counter() - te
+
+        # --- leader track
+        tf = time.perf_counter()
+        chosen = -1
+        ok = False
+        if self.track is None:
+            xy0 = self.initial_position()
+            if xy0 is not None:
+                self.track = LeaderTrack(xy0, self._t_first, self.params)
+            elif groups:
+                want = polar_to_cartesian(np.array([self.robot.r_d, self.robot.alpha_d]))
+                k0 = int(np.argmin([np.linalg.norm(gr.reference - want) for gr in groups]))
+                self.track = LeaderTrack(groups[k0].reference, t, self.params, groups[k0].d)
+        if self.track is not None and self.track.lost and cfg.reacquire and groups:
+            want = polar_to_cartesian(np.array([self.robot.r_d, self.robot.alpha_d]))
+            k0 = int(np.argmin([np.linalg.norm(gr.reference - want) for gr in groups]))
+            self.track.reset(groups[k0].reference, t, groups[k0].d)
+        if self.track is not None:
+            if t > self.track.t:
+                Hx = interaction_matrix(self.track.xy, cam.xi, -self.ref_depth)
+                ego_rate = Hx @ u_f
+                Z = np.array(z_list).reshape(-1, 4)
+                R = np.array(r_list).reshape(-1, 4, 4)
+                res = self.track.step(t, ego_rate, Z, R)
+                chosen, ok = res.chosen, res.ok
+            xy = self.track.xy
+            d = self.track.d
+            lost = self.track.lost
+        else:
+            xy = np.full(2, np.nan)
+            d = np.zeros(2)
+            lost = self._t_first is not None and t - self._t_first > cfg.lost_after
+        timings["filter"] = time.perf_counter() - tf
+        timings["total"] = sum(timings.values())
+        self.last = FrameDiagnostics(win.ids, labels, tuple(groups), chosen, n_motions)
+        polar = to_polar(xy) if np.all(np.isfinite(xy)) else np.full(2, np.nan)
+        d_polar = feedforward_polar(xy, d) if np.all(np.isfinite(xy)) else np.full(2, np.nan)
+        return LeaderEstimate(
+            t=float(t),
+            ok=bool(ok and not lost),
+            lost=bool(lost),
+            xy=np.asarray(xy, dtype=np.float64),
+            polar=np.asarray(polar, dtype=np.float64),
+            d=np.asarray(d, dtype=np.float64),
+            d_polar=np.asarray(d_polar, dtype=np.float64),
+            u_f=np.asarray(u_f, dtype=np.float64).copy(),
+            n_tracks=int(n),
+            n_groups=len(groups),
+            timings=timings,
+        )

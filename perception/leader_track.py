@@ -1,0 +1,348 @@
+"""The leader's reference point from its group of tracks, and the Kalman-filtered leader track.
+
+* :class:`BodyModel` -- tracked points lie at unknown heights on the leader's body (an upright
+  cylinder: its top disc and the side facing the camera), so the centroid of its group is not the
+  image of the body centre. The follower knows the robots' size from the scenario (not
+  communication): the model projects the visible surface of a robot at every ground distance
+  with the camera model, tabulates the radius of the group centroid against the radius of the
+  reference point (the body centre, depth ``reference_depth``), and inverts that table; the
+  bearing of the centroid is unbiased by symmetry. It also gives the image size of a robot at a
+  radius, the spatial scale of the segmentation's grouping.
+* :class:`LeaderTrack` -- a filterpy ``KalmanFilter`` over ``s = (x, y, d_x, d_y)``: the
+  leader's calibrated image position and its feed-forward ``d_lf`` of (8). The image velocity is
+  ``H(x, y) u_f + d``: the follower's own motion (estimated from the background, (13)) is the
+  control input, the leader's own contribution ``d`` is modelled as constant (constant velocity
+  in calibrated coordinates, white acceleration noise). The measurement is a group's
+  reference point and its ``d`` (14). One group per frame is associated by a Mahalanobis gate
+  (chi-square on 4 dof); frames with no group inside the gate coast; after ``lost_after`` seconds
+  without an update the leader is declared lost.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import ArrayLike, NDArray
+
+from omniform.perception.camera import project, radius_for_ground_distance
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["DENSITIES", "BodyModel", "LeaderTrack", "TrackError", "TrackParams", "TrackStep"]
+
+DENSITIES = ("surface", "image")
+
+
+class TrackError(ValueError):
+    """Bad parameters or measurements for the leader track."""
+
+
+def _body_samples(
+    D: float, radius: float, height: float, mount: float, xi: float, density: str
+) -> tuple[FloatArray, FloatArray]:
+    """Images ``(N, 2)`` and weights ``(N,)`` of the visible surface of a robot centred at
+    ground distance ``D`` on the x axis (top disc + the side facing the camera)."""
+    nr, na, nz = 8, 32, 8
+    # top disc (camera above it: always visible), area elements r dr da
+    rr = (np.arange(nr) + 0.5) / nr * radius
+    aa = (np.arange(na) + 0.5) / na * 2 * math.pi
+    R_, A_ = np.meshgrid(rr, aa, indexing="ij")
+    top = np.stack(
+        [D + R_ * np.cos(A_), R_ * np.sin(A_), np.full_like(R_, -(mount - height))], -1
+    ).reshape(-1, 3)
+    w_top = (R_ * (radius / nr) * (2 * math.pi / na)).reshape(-1)
+    # side: visible where the outward normal faces the camera: cos(az) < -radius / D
+    az = (np.arange(2 * na) + 0.5) / (2 * na) * 2 * math.pi
+    zz = (np.arange(nz) + 0.5) / nz * height
+    AZ, ZZ = np.meshgrid(az, zz, indexing="ij")
+    vis = np.cos(AZ) < -radius / max(D, 1e-9)
+    side = np.stack([D + radius * np.cos(AZ), radius * np.sin(AZ), -(mount - ZZ)], -1)[vis].reshape(
+        -1, 3
+    )
+    w_side = np.full(len(side), radius * (2 * math.pi / (2 * na)) * (height / nz))
+    pts = np.concatenate([top, side])
+    w = np.concatenate([w_top, w_side])
+    if density == "image":
+        # weight by the solid angle an area element subtends: cos(incidence) / distance^2
+        dist = np.linalg.norm(pts, axis=1)
+        n_top = np.tile([0.0, 0.0, 1.0], (len(top), 1))
+        n_side = np.stack([np.cos(AZ[vis]), np.sin(AZ[vis]), np.zeros(int(vis.sum()))], 1)
+        normals = np.concatenate([n_top, n_side])
+        cos_inc = np.abs(np.sum(normals * (-pts), axis=1)) / dist
+        w = w * cos_inc / dist**2
+    xy, _ = project(pts, xi)
+    return xy, w
+
+
+@dataclass(frozen=True)
+class BodyModel:
+    """Tabulated centroid -> reference-point radius map of a robot's image (see module doc).
+
+    Attributes:
+        r_centroid: ``(K,)`` increasing radius of the group centroid (for the chosen density).
+        r_midrange: ``(K,)`` mid-point of the innermost and outermost image radius of the robot's
+            visible surface (its silhouette: independent of where on the body points are tracked).
+        flow_spread: ``(K,)`` relative difference of the image motion of the robot's top and
+            bottom points under one rigid motion, ``1 - lambda_top / lambda_bottom`` (motion goes
+            as ``1 / lambda``): how differently tracks on one robot may move.
+        r_reference: ``(K,)`` radius of the reference point (body centre) at the same distance.
+        extent: ``(K,)`` image size (largest span, calibrated) of the robot there.
+        distance: ``(K,)`` the ground distances tabulated (m).
+    """
+
+    r_centroid: FloatArray
+    r_reference: FloatArray
+    extent: FloatArray
+    distance: FloatArray
+    r_midrange: FloatArray
+    flow_spread: FloatArray
+
+    @classmethod
+    def build(
+        cls,
+        xi: float,
+        mount_height: float,
+        robot_radius: float,
+        robot_height: float,
+        *,
+        density: str = "surface",
+        max_distance: float = 12.0,
+        n: int = 96,
+    ) -> BodyModel:
+        """Tabulate for ground distances from just outside contact (two radii) to
+        ``max_distance``. ``density``: ``"surface"`` (tracked points uniform on the body's
+        surface, e.g. features frames) or ``"image"`` (uniform in the image, e.g. corners on a
+        rendered frame)."""
+        if density not in DENSITIES:
+            raise TrackError(f"density={density!r} must be one of {', '.join(DENSITIES)}")
+        if not (0.0 < robot_height < mount_height and robot_radius > 0.0):
+            raise TrackError("need 0 < robot_height < mount_height and robot_radius > 0")
+        ref_depth = mount_height - robot_height / 2
+        Ds = np.geomspace(2.0 * robot_radius, max_distance, n)
+        rc, rf, ex, rm = [], [], [], []
+        for D in Ds:
+            xy, w = _body_samples(float(D), robot_radius, robot_height, mount_height, xi, density)
+            c = np.sum(w[:, None] * xy, axis=0) / np.sum(w)
+            rc.append(float(c[0]))
+            rr = np.hypot(xy[:, 0], xy[:, 1])
+            rm.append(0.5 * float(rr.min() + rr.max()))
+            rf.append(float(radius_for_ground_distance(D, xi, ref_depth)))
+            ex.append(float(max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1]))))
+        r_c = np.array(rc)
+        r_m = np.array(rm)
+        # keep the monotone part (beyond the horizon the maps saturate)
+        keep = np.concatenate([[True], (np.diff(r_c) > 1e-9) & (np.diff(r_m) > 1e-9)])
+        keep = np.cumprod(keep).astype(bool)
+        d_top, d_bot = mount_height - robot_height, mount_height
+        lam_t = d_top + xi * np.hypot(Ds, d_top)
+        lam_b = d_bot + xi * np.hypot(Ds, d_bot)
+        spread = 1.0 - lam_t / lam_b
+        return cls(
+            r_c[keep], np.array(rf)[keep], np.array(ex)[keep], Ds[keep], r_m[keep], spread[keep]
+        )
+
+    def spread_at(self, r: ArrayLike) -> FloatArray:
+        """:attr:`flow_spread` at image radius ``r`` ``(N,)``."""
+        return np.asarray(
+            np.interp(np.asarray(r, dtype=np.float64), self.r_centroid, self.flow_spread)
+        )
+
+    def reference_midrange(self, points: ArrayLike) -> FloatArray:
+        """Reference points from groups' tracked points ``(..., n, 2)`` (calibrated; e.g.
+        ``(n, 2)`` one group in one frame or ``(F, n, 2)`` over frames) -> ``(..., 2)``: the
+        bearing of the centroid, the radius mapped from the mid-point of the points' radial
+        extremes through the silhouette table (independent of the point density)."""
+        p = np.asarray(points, dtype=np.float64)
+        c = p.mean(axis=-2)
+        rr = np.hypot(p[..., 0], p[..., 1])
+        mid = 0.5 * (rr.min(axis=-1) + rr.max(axis=-1))
+        r_ref = np.interp(mid, self.r_midrange, self.r_reference)
+        rc = np.hypot(c[..., 0], c[..., 1])
+        scale = np.where(rc > 0, r_ref / np.where(rc > 0, rc, 1.0), 1.0)
+        return np.asarray(c * scale[..., None])
+
+    def reference(self, centroid: ArrayLike) -> FloatArray:
+        """Group centroids ``(N, 2)`` (calibrated) -> reference points ``(N, 2)``."""
+        c = np.atleast_2d(np.asarray(centroid, dtype=np.float64))
+        r = np.hypot(c[:, 0], c[:, 1])
+        r_ref = np.interp(r, self.r_centroid, self.r_reference)
+        scale = np.where(r > 0, r_ref / np.where(r > 0, r, 1.0), 1.0)
+        return np.asarray(c * scale[:, None])
+
+    def velocity(self, centroid: ArrayLike, flow: ArrayLike) -> FloatArray:
+        """Map the group's mean flow ``(N, 2)`` through the Jacobian of :meth:`reference`: the
+        radial part scaled by ``dr_ref/dr_c``, the tangential part by ``r_ref / r_c``."""
+        c = np.atleast_2d(np.asarray(centroid, dtype=np.float64))
+        f = np.atleast_2d(np.asarray(flow, dtype=np.float64))
+        r = np.hypot(c[:, 0], c[:, 1])
+        safe = np.where(r > 0, r, 1.0)
+        er = c / safe[:, None]
+        et = np.stack([-er[:, 1], er[:, 0]], axis=1)
+        slope = np.gradient(self.r_reference, self.r_centroid)
+        k_rad = np.interp(r, self.r_centroid, slope)
+        k_tan = np.interp(r, self.r_centroid, self.r_reference) / safe
+        fr = np.sum(f * er, axis=1)
+        ft = np.sum(f * et, axis=1)
+        return np.asarray((k_rad * fr)[:, None] * er + (k_tan * ft)[:, None] * et)
+
+    def extent_at(self, r: ArrayLike) -> FloatArray:
+        """Image size (calibrated) of a robot whose group lies at image radius ``r`` ``(N,)``."""
+        return np.asarray(np.interp(np.asarray(r, dtype=np.float64), self.r_centroid, self.extent))
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Leader-track tuning.
+
+    Attributes:
+        gate_chi2: Mahalanobis gate on the 4-dof innovation (18.47 = 99.9%).
+        lost_after: seconds without an associated measurement before the leader is lost.
+        accel_noise: white-noise rate of change of ``d`` (calibrated units / s^2, 1 sigma).
+        position_noise: extra position process noise (calibrated units / sqrt(s)).
+        init_position_std: initial position uncertainty (calibrated units).
+        init_d_std: initial uncertainty of ``d`` (calibrated units / s).
+    """
+
+    gate_chi2: float = 18.47
+    lost_after: float = 1.0
+    accel_noise: float = 1.5
+    position_noise: float = 0.01
+    init_position_std: float = 0.03
+    init_d_std: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("gate_chi2", "lost_after", "accel_noise", "init_position_std", "init_d_std"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise TrackError(f"{name}={v!r} must be finite and > 0")
+        if not (math.isfinite(self.position_noise) and self.position_noise >= 0.0):
+            raise TrackError(f"position_noise={self.position_noise!r} must be >= 0")
+
+
+@dataclass(frozen=True)
+class TrackStep:
+    """Outcome of one :meth:`LeaderTrack.step`: ``ok`` a measurement was associated (its index
+    ``chosen``, ``-1`` if none), ``lost`` the track is lost, ``m2`` the candidates' squared
+    Mahalanobis distances ``(K,)``."""
+
+    ok: bool
+    lost: bool
+    chosen: int
+    m2: FloatArray
+
+
+class LeaderTrack:
+    """Kalman filter over the leader's image position and feed-forward (see module doc)."""
+
+    def __init__(
+        self,
+        xy0: ArrayLike,
+        t0: float,
+        params: TrackParams | None = None,
+        d0: ArrayLike | None = None,
+    ) -> None:
+        self.params = params if params is not None else TrackParams()
+        p0 = np.asarray(xy0, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(p0)):
+            raise TrackError(f"initial position {p0.tolist()} is not finite")
+        d_init = np.zeros(2) if d0 is None else np.asarray(d0, dtype=np.float64).reshape(2)
+        kf = KalmanFilter(dim_x=4, dim_z=4, dim_u=2)
+        kf.x = np.concatenate([p0, d_init]).reshape(4, 1)
+        kf.P = np.diag(
+            [self.params.init_position_std**2] * 2 + [self.params.init_d_std**2] * 2
+        ).astype(np.float64)
+        kf.H = np.eye(4)
+        kf.F = np.eye(4)
+        kf.B = np.zeros((4, 2))
+        self.kf = kf
+        self.t = float(t0)
+        self.t_update = float(t0)
+        self._lost = False
+
+    # -- state
+    @property
+    def xy(self) -> FloatArray:
+        return np.asarray(self.kf.x[:2, 0], dtype=np.float64).copy()
+
+    @property
+    def d(self) -> FloatArray:
+        return np.asarray(self.kf.x[2:, 0], dtype=np.float64).copy()
+
+    @property
+    def P(self) -> FloatArray:
+        return np.asarray(self.kf.P, dtype=np.float64).copy()
+
+    @property
+    def lost(self) -> bool:
+        return self._lost
+
+    # -- filter
+    def predict(self, t: float, ego_rate: ArrayLike) -> None:
+        """Propagate to time ``t`` with the image velocity the follower's own motion causes at
+        the leader, ``ego_rate = H(x, y) u_f`` ``(2,)`` (zero if unknown)."""
+        dt = float(t) - self.t
+        if not math.isfinite(dt) or dt < 0.0:
+            raise TrackError(f"time went backwards: {self.t} -> {t}")
+        if dt == 0.0:
+            return
+        e = np.asarray(ego_rate, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(e)):
+            e = np.zeros(2)
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        B = np.zeros((4, 2))
+        B[0, 0] = B[1, 1] = dt
+        qa = self.params.accel_noise**2
+        qp = self.params.position_noise**2
+        # white-noise acceleration on d (continuous), integrated over dt
+        Q = np.zeros((4, 4))
+        for i in range(2):
+            Q[i, i] = qa * dt**3 / 3.0 + qp * dt
+            Q[i, i + 2] = Q[i + 2, i] = qa * dt**2 / 2.0
+            Q[i + 2, i + 2] = qa * dt
+        self.kf.predict(u=e.reshape(2, 1), B=B, F=F, Q=Q)
+        self.t = float(t)
+
+    def mahalanobis2(self, z: ArrayLike, R: ArrayLike) -> FloatArray:
+        """Squared Mahalanobis distances ``(K,)`` of measurements ``z (K, 4)`` with covariances
+        ``R (K, 4, 4)`` from the predicted state."""
+        Z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        Rs = np.asarray(R, dtype=np.float64).reshape(-1, 4, 4)
+        y = Z - self.kf.x[:, 0][None, :]
+        S = self.kf.P[None, :, :] + Rs
+        sol = np.linalg.solve(S, y[..., None])[..., 0]
+        return np.asarray(np.einsum("ki,ki->k", y, sol))
+
+    def step(self, t: float, ego_rate: ArrayLike, z: ArrayLike, R: ArrayLike) -> TrackStep:
+        """Predict to ``t``, associate the candidate with the smallest Mahalanobis distance
+        inside the gate, update with it; coast if none; check the loss bound.
+
+        ``z (K, 4)``: candidates' ``(x_ref, y_ref, d_x, d_y)``; ``R (K, 4, 4)``; K may be 0."""
+        self.predict(t, ego_rate)
+        Z = np.asarray(z, dtype=np.float64).reshape(-1, 4)
+        Rs = np.asarray(R, dtype=np.float64).reshape(-1, 4, 4)
+        if len(Z) != len(Rs):
+            raise TrackError(f"{len(Z)} measurements but {len(Rs)} covariances")
+        finite = np.all(np.isfinite(Z), axis=1) & np.all(np.isfinite(Rs.reshape(-1, 16)), axis=1)
+        m2 = np.full(len(Z), np.inf)
+        if self._lost:
+            return TrackStep(False, True, -1, m2)
+        if np.any(finite):
+            m2[finite] = self.mahalanobis2(Z[finite], Rs[finite])
+        chosen = -1
+        if len(Z) and float(np.min(m2)) <= self.params.gate_chi2:
+            chosen = int(np.argmin(m2))
+            Rc = 0.5 * (Rs[chosen] + Rs[chosen].T)
+            self.kf.update(Z[chosen].reshape(4, 1), R=Rc)
+            self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
+            self.t_update = self.t
+        elif self.t - self.t_update > self.params.lost_after:
+            self._lost = True
+        return TrackStep(chosen >= 0, self._lost, chosen, m2)
+
+    def reset(self, xy0: ArrayLike, t: float, d0: ArrayLike | None = None) -> None:
+        """Re-initialise (e.g. re-acquisition after a loss)."""
+        self.__init__(xy0, t, self.params, d0)  # type: ignore[misc]
