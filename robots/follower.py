@@ -189,6 +189,12 @@ class FollowerNode:
         self.stats = NodeStats()
         self.stats.extra.update(frames=0, lost=0, not_ok=0, camera_changed=0)
 
+    def prepare(self, camera: CameraModel) -> None:
+        """Build the perception for ``camera`` now (imports, lifted rays, filters), so that the
+        first frame is not slow. A first frame with another calibration rebuilds it."""
+        self.camera = camera
+        self.perception = self._perception_factory(camera, self.scenario, self.robot)
+
     # -- decoding ---------------------------------------------------------------------------
 
     def on_payload(self, payload: bytes, received: float | None = None) -> FollowerOutput | None:
@@ -218,9 +224,8 @@ class FollowerNode:
             self.stats.ignored += 1
             return None
         cam = camera_of(frame)
-        if self.camera is None:
-            self.camera = cam
-            self.perception = self._perception_factory(cam, self.scenario, self.robot)
+        if self.camera is None or (self.stats.extra["frames"] == 0 and cam != self.camera):
+            self.prepare(cam)  # the first frame's calibration is the one that counts
         elif cam != self.camera:
             # a recalibrated camera invalidates the tracks; treat it as a malformed stream
             self.stats.extra["camera_changed"] += 1
@@ -240,7 +245,8 @@ class FollowerNode:
         t_p = time.perf_counter()
         try:
             if frame.encoding == "mono8":
-                est = perception.process_image(frame.image, frame.t)
+                # wire arrays are read-only views of the message; OpenCV wants its own buffer
+                est = perception.process_image(np.array(frame.image), frame.t)
             else:
                 est = perception.process_features(frame.ids, frame.uv, frame.t)
         except ValueError as exc:  # PerceptionError: a frame it cannot use -> a stop, counted
@@ -386,6 +392,9 @@ def serve(scenario: Scenario, name: str, conf: Any, bounds: LoopBounds | None = 
     import zenoh
 
     node = FollowerNode(scenario, name)
+    w = scenario.world
+    # warm start: the camera the scenario describes (the first frame confirms or replaces it)
+    node.prepare(CameraModel.for_image(w.xi, w.image_size[0], w.image_size[1], w.mount_height))
     keys = FollowerKeys.of(Keys(scenario.world.name), name)
     stop = threading.Event()
     with stop_on_signals(stop), zenoh.open(conf) as session:
