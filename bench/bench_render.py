@@ -2,7 +2,8 @@
 
 Run: ``.venv/bin/python -m bench.bench_render`` (about a minute). Options: ``--frames``,
 ``--sizes``, ``--robots``, ``--xi``, ``--threads`` (OpenCV thread counts to try, 0 = OpenCV's
-default).
+default), ``--rounds`` (the rows of one size are measured in interleaved rounds, so a burst of
+load from other jobs hits every row alike).
 
 "robots" counts the *other* robots in view of the viewer (the viewer itself is not drawn), all
 placed 0.5-2.5 m away at spread bearings; every frame the viewer and the robots move (new
@@ -58,6 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from omniform.perception.camera import CameraModel
     from omniform.world_sim.features import FeatureWorld
     from omniform.world_sim.render import Renderer
+    from omniform.world_sim.texture import procedural_ground
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200)
@@ -65,42 +67,56 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--robots", type=int, nargs="+", default=[1, 3, 6])
     ap.add_argument("--xi", type=float, default=1.0)
     ap.add_argument("--threads", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--rounds", type=int, default=4)
     args = ap.parse_args(argv)
 
     default_threads = cv2.getNumThreads()
     print(
         f"# bench_render: python {platform.python_version()}, numpy {np.__version__}, "
         f"opencv {cv2.__version__}, {os.cpu_count()} cpus, xi={args.xi}, "
-        f"{args.frames} frames per row"
+        f"{args.frames} frames per row in {args.rounds} interleaved rounds"
     )
-    print("| cv2 threads | size | robots | labels | median ms | p90 ms |")
-    print("|---|---|---|---|---|---|")
-    medians: dict[tuple[int, int, int, bool], float] = {}
+    t0 = time.perf_counter()
+    procedural_ground(1)
+    t_texture = time.perf_counter() - t0
+    samples: dict[tuple[int, int, int, bool], list[np.ndarray]] = {}
     build: dict[int, float] = {}
+    per_round = max(args.frames // args.rounds, 1)
     for size in args.sizes:
         cam = CameraModel.for_image(args.xi, size, size, 0.5)
         t0 = time.perf_counter()
         r = Renderer(cam, 0.15, 0.3, seed=1)
         build[size] = time.perf_counter() - t0
-        for th in args.threads:
-            cv2.setNumThreads(th if th > 0 else default_threads)
-            n_th = cv2.getNumThreads()
+        poses = {n: _poses(n, per_round * args.rounds, seed=n) for n in args.robots}
+        for rnd in range(args.rounds):
+            for th in args.threads:
+                cv2.setNumThreads(th if th > 0 else default_threads)
+                for n in args.robots:
+                    for labels in (False, True):
+
+                        def frame(p: np.ndarray, lb: bool = labels, rr: Renderer = r) -> object:
+                            return rr.render(p, 0, labels=lb)
+
+                        chunk = poses[n][rnd * per_round : (rnd + 1) * per_round]
+                        samples.setdefault((th, size, n, labels), []).append(_time(frame, chunk))
+    cv2.setNumThreads(default_threads)
+    print("| cv2 threads | size | robots | labels | median ms | p90 ms |")
+    print("|---|---|---|---|---|---|")
+    medians: dict[tuple[int, int, int, bool], float] = {}
+    for th in args.threads:
+        n_th = th if th > 0 else default_threads
+        for size in args.sizes:
             for n in args.robots:
-                poses = _poses(n, args.frames, seed=n)
                 for labels in (False, True):
-
-                    def frame(p: np.ndarray, lb: bool = labels, rr: Renderer = r) -> object:
-                        return rr.render(p, 0, labels=lb)
-
-                    ms = _time(frame, poses)
+                    ms = np.concatenate(samples[(th, size, n, labels)])
                     med, p90 = float(np.median(ms)), float(np.percentile(ms, 90))
                     medians[(th, size, n, labels)] = med
                     print(
                         f"| {n_th} | {size} | {n} | {'on' if labels else 'off'} | "
                         f"{med:.2f} | {p90:.2f} |"
                     )
-    cv2.setNumThreads(default_threads)
     print()
+    print(f"procedural ground texture (2048x2048 + pyramid, once per process): {t_texture:.2f} s")
     print("| size | renderer construction (s) |")
     print("|---|---|")
     for size, sec in build.items():
@@ -124,13 +140,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         cam = CameraModel.for_image(args.xi, size, size, 0.5)
         for n in args.robots:
             fw = FeatureWorld(cam, 0.15, 0.3, n + 1, seed=1)
-            poses = _poses(n, args.frames, seed=n)
+            fposes = _poses(n, args.frames, seed=n)
 
             def observe(p: np.ndarray, w: FeatureWorld = fw) -> object:
                 return w.observe(p, 0)
 
-            ms = _time(observe, poses)
-            pts = len(fw.observe(poses[0], 0))
+            ms = _time(observe, fposes)
+            pts = len(fw.observe(fposes[0], 0))
             print(f"| {size} | {n} | {np.median(ms):.2f} | {np.percentile(ms, 90):.2f} | {pts} |")
     return 0
 
