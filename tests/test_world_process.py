@@ -174,7 +174,9 @@ def test_realtime_watchdog_and_malformed_commands_between_processes(
     last_ok = max(i for i, s in enumerate(src) if s == "ok")
     first_stale = src.index("stale")
     assert first_stale > last_ok
-    assert (first_stale - last_ok) * dt <= wd + 3 * dt
+    # the last command answers tick 19; it is stale once (k - 19) dt > wd, in sim time
+    assert first_stale == last_ok + 1
+    assert 19 <= last_ok <= 19 + round(wd / dt)
     assert set(src[first_stale:]) == {"stale"}
     lead_i = tr.index("leader")
     np.testing.assert_array_equal(tr.commands[lead_i, first_stale:], 0.0)

@@ -22,7 +22,11 @@ Clocks:
   answer the clock, followers their frame. Deterministic: same scenario, same answers, same file.
 * ``realtime``: the world steps on the wall clock (tick ``k`` at ``start + k dt``) with the latest
   command of each robot; a command older than the watchdog (``watchdog`` sim seconds, the
-  scenario's by default) is a stop (``stale``).
+  scenario's by default) is a stop (``stale``). Its age is counted in sim time from the tick it
+  answers (its ``seq``, capped at the tick during which it arrived): at tick ``k`` a command for
+  tick ``j`` is stale once ``(k - j) dt > watchdog``. Sim time never runs ahead of the wall clock
+  (a world that falls behind catches up without sleeping), so a command is never used longer in
+  wall time than it would be in a real robot, and the watchdog holds during catch-up too.
 
 Before tick 0 it waits (at most ``startup_timeout`` s) for every robot's liveliness token (and for
 each live follower's camera subscription to be matched), then starts anyway with whoever is
@@ -210,14 +214,17 @@ class WorldStats:
 class Inbox:
     """Thread-safe state the subscriber callbacks fill and the tick loop waits on."""
 
-    def __init__(self, names: tuple[str, ...]) -> None:
+    def __init__(self, names: tuple[str, ...], lockstep: bool = True) -> None:
         self.names = names
+        self.lockstep = lockstep
         self.cond = threading.Condition()
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
         self.waiting_tick = -1
         self.answers: dict[str, CmdVel] = {}
-        self.latest: dict[str, tuple[CmdVel, float]] = {}
+        # realtime: each robot's newest command and the tick it counts from (its seq, but never
+        # later than the world's tick when it arrived: a command cannot claim to be from the future)
+        self.latest: dict[str, tuple[CmdVel, int]] = {}
         self.malformed = dict.fromkeys(names, 0)
         self.late = dict.fromkeys(names, 0)
         self.malformed_unknown = 0
@@ -250,11 +257,13 @@ class Inbox:
                     robot, f"dropping cmd_vel on {robot!r}'s key that names robot {cmd.robot!r}"
                 )
                 return
-            self.latest[robot] = (cmd, time.monotonic())
+            prev = self.latest.get(robot)
+            if prev is None or cmd.seq >= prev[0].seq:
+                self.latest[robot] = (cmd, min(cmd.seq, max(self.waiting_tick, 0)))
             if cmd.seq == self.waiting_tick:
                 self.answers[robot] = cmd
                 self.cond.notify_all()
-            elif cmd.seq < self.waiting_tick:
+            elif cmd.seq < self.waiting_tick and self.lockstep:
                 self.late[robot] += 1
 
     def on_alive(self, key: str, put: bool) -> None:
@@ -385,7 +394,7 @@ def run(
         robots={n: RobotCounters() for n in names},
         trajectory=str(out / TRAJECTORY_FILE),
     )
-    inbox = Inbox(names)
+    inbox = Inbox(names, lockstep=clock == "lockstep")
 
     def on_cmd(sample: Any) -> None:
         inbox.on_cmd(str(sample.key_expr), bytes(sample.payload.to_bytes()))
@@ -473,14 +482,14 @@ def run(
                         else:
                             sources[n] = "missed" if n in seen else "none"
                 else:
+                    inbox.begin_tick(k)
                     publish_tick(k)
-                    now = time.monotonic()
                     with inbox.cond:
                         latest = dict(inbox.latest)
                     for n in names:
                         if n not in latest:
                             sources[n] = "none"
-                        elif now - latest[n][1] > wd:
+                        elif (k - latest[n][1]) * w.dt > wd + 1e-9:
                             sources[n] = "stale"
                         else:
                             cmd = latest[n][0]
