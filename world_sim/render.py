@@ -87,6 +87,8 @@ I16 = NDArray[np.int16]
 LOD_BIAS = -1.5  # tuned against a supersampled reference (tests/test_render.py)
 _ROW = 256  # width of the packed per-level ground buffers
 _D_CLAMP = 5000.0  # metres: ground hit points farther than this are pulled in (top pyramid level)
+_MAX_COORD = 30000  # texel coordinates must stay within cv2.remap's int16 fixed point
+_MAX_PADDED_TEXELS = 1 << 25  # largest padded copy of a pyramid level (texels)
 _BBOX_SAMPLES = 48  # points per rim circle for a robot's image bounding box
 _BBOX_PAD = 3  # pixels
 
@@ -196,6 +198,10 @@ class _Level:
 class Renderer:
     """Renders the ``mono8`` image (and optional labels) one robot's camera sees.
 
+    One renderer serves every robot (they carry identical cameras); :meth:`render` reuses
+    internal buffers, so a renderer must not be shared between threads (returned arrays are
+    fresh and belong to the caller).
+
     Args:
         camera: the (identical) camera on every robot.
         robot_radius, robot_height: body cylinder of every robot (``robot_height < mount_height``).
@@ -301,7 +307,15 @@ class Renderer:
             texel = self.ground.level_texel_m(L)
             period = int(self.ground.levels[L].shape[0])
             need = int(math.ceil(float(np.max(np.hypot(pts[:, 0], pts[:, 1]))) / texel)) + 3
-            pad = need if need <= 4 * period + 1024 else 0
+            if need + period >= _MAX_COORD:
+                raise RenderError(
+                    f"ground pixels of pyramid level {L} reach {need} texels from the camera: "
+                    "the camera magnifies the ground too much for this texture (use a coarser "
+                    "texel or a smaller image)"
+                )
+            # pad the level periodically so that no sample wraps (fast path of cv2.remap);
+            # if that copy would be too large, keep the level as is and let BORDER_WRAP wrap
+            pad = need if (period + 2 * need) ** 2 <= _MAX_PADDED_TEXELS else 0
             levels.append(
                 _Level(
                     level=L,
