@@ -327,6 +327,19 @@ def _row(name: str, pose: NDArray[np.float64], u: NDArray[np.float64], src: str)
     )
 
 
+def _finish_stats(stats: WorldStats, inbox: Inbox, world: World, dt: float) -> None:
+    stats.sim_time = stats.ticks * dt
+    if stats.wall_time > 0:
+        stats.real_time_factor = stats.sim_time / stats.wall_time
+        stats.ticks_per_second = stats.ticks / stats.wall_time
+    with inbox.cond:
+        for n in world.names:
+            stats.robots[n].malformed = inbox.malformed[n]
+            stats.robots[n].late = inbox.late[n]
+        stats.malformed_unknown_robot = inbox.malformed_unknown
+    stats.halted = [n for i, n in enumerate(world.names) if world.halted[i]]
+
+
 def _matching(pub: Any) -> bool:
     st = pub.matching_status
     return bool(getattr(st, "matching", st))
@@ -528,6 +541,7 @@ def run(
                     )
                 )
                 k += 1
+                stats.ticks = k
                 if clock == "realtime":
                     wake = t0 + k * w.dt
                     left = wake - time.monotonic()
@@ -535,7 +549,6 @@ def run(
                         stop.wait(left)
                     else:
                         stats.overruns += 1
-            stats.ticks = k
             # the final poses: nothing is applied after the last tick
             writer.write_tick(
                 k,
@@ -549,22 +562,15 @@ def run(
             writer.close()
             stats.wall_time = time.monotonic() - t0
             stats.exit_reason = "signal" if stop.is_set() else "done"
+            _finish_stats(stats, inbox, world, w.dt)
+            (out / STATS_FILE).write_text(stats.to_json() + "\n", encoding="utf-8")
+            # last of all, so that whoever sees "done" finds both files complete
             try:
-                clock_pub.put(encode(Clock(tick=stats.ticks, t=stats.ticks * w.dt, dt=w.dt,
-                                           state="done")))  # fmt: skip
+                clock_pub.put(
+                    encode(Clock(tick=stats.ticks, t=stats.ticks * w.dt, dt=w.dt, state="done"))
+                )
             except zenoh.ZError as exc:
                 log.warning("could not publish the final clock: %s", exc)
-        stats.sim_time = stats.ticks * w.dt
-        if stats.wall_time > 0:
-            stats.real_time_factor = stats.sim_time / stats.wall_time
-            stats.ticks_per_second = stats.ticks / stats.wall_time
-        with inbox.cond:
-            for n in names:
-                stats.robots[n].malformed = inbox.malformed[n]
-                stats.robots[n].late = inbox.late[n]
-            stats.malformed_unknown_robot = inbox.malformed_unknown
-        stats.halted = [n for i, n in enumerate(names) if world.halted[i]]
-        (out / STATS_FILE).write_text(stats.to_json() + "\n", encoding="utf-8")
     return stats
 
 
