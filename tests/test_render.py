@@ -18,6 +18,7 @@ from omniform.world_sim.render import (
     RenderError,
     body_centroid,
     camera_frame_poses,
+    centroid_radius_table,
     cylinder_entry,
     reference_pixel,
     self_radius,
@@ -481,3 +482,31 @@ def test_klt_flow_matches_the_camera_model(xi: float) -> None:
     )
     as_ground = cam.to_pixel(cm.project(np.stack([gx, gy, np.full_like(gx, -H_MOUNT)], -1), xi)[0])
     assert np.median(np.linalg.norm(nxt[mr] - as_ground, axis=1)) > 3.0 * np.median(err_r)
+
+
+@pytest.mark.parametrize("xi", [0.8, 1.0])
+def test_centroid_to_reference_table(xi: float) -> None:
+    """The centroid of a robot's pixels lies on its reference point's bearing; the radius
+    table maps the rendered centroid onto the reference point's radius."""
+    r = renderer(xi)
+    cam = r.camera
+    depth = H_MOUNT - H_BODY / 2
+    D = np.linspace(0.4, 4.0, 19)
+    rc, rr = centroid_radius_table(cam, R_BODY, H_BODY, depth, D)
+    assert np.all(np.diff(rc) > 0.0) and np.all(np.diff(rr) > 0.0)
+    # the pixel centroid of a rendered robot, mapped through the table, is its reference pixel
+    for dist, bearing in ((0.7, 1.1), (1.3, -2.4)):
+        poses = np.array([VIEWER, place(VIEWER, dist, bearing, 0.0)])
+        _, lab = r.render(poses, 0, labels=True)
+        assert lab is not None
+        got, _ = label_centroid(lab, 1)
+        xy = cam.to_calibrated(got)
+        ang = math.atan2(xy[1], xy[0])
+        assert abs(math.remainder(ang - bearing, 2.0 * math.pi)) < 1.5 / cam.focal_px / np.hypot(
+            *xy
+        )
+        r_ref = float(np.interp(np.hypot(*xy), rc, rr))
+        ref = cam.to_pixel(np.array([r_ref * math.cos(ang), r_ref * math.sin(ang)]))
+        want = reference_pixel(cam, poses, 0, 1, depth)
+        assert np.hypot(*(ref - want)) < 1.0
+        assert np.hypot(*(got - want)) > 0.3  # the correction is not trivial at this range

@@ -67,6 +67,7 @@ __all__ = [
     "Renderer",
     "body_centroid",
     "camera_frame_poses",
+    "centroid_radius_table",
     "cylinder_entry",
     "reference_pixel",
     "self_radius",
@@ -645,3 +646,39 @@ def body_centroid(
         return BodyProjection(uv=nan, xy=nan.copy(), area_px=0.0)
     c = (cen * w[:, None]).sum(axis=0) / tot
     return BodyProjection(uv=c, xy=camera.to_calibrated(c), area_px=tot)
+
+
+def centroid_radius_table(
+    camera: CameraModel,
+    robot_radius: float,
+    robot_height: float,
+    reference_depth: float,
+    distances: ArrayLike,
+) -> tuple[F64, F64]:
+    """Calibrated image radius of a lone robot's visible-body centroid and of its reference
+    point, for robots at ground ``distances`` ``(K,)`` (m) from the viewer.
+
+    By the mirror symmetry of camera and body about the vertical plane through both axes, the
+    centroid of the body's pixels lies on the reference point's bearing; only the radius
+    differs. Interpolating ``r_reference`` against ``r_centroid`` turns the centre of gravity
+    of a segmented leader (the paper's leader position) into its reference point. Returns
+    ``(r_centroid (K,), r_reference (K,))``; NaN where no part of the body is in the image.
+    """
+    d = np.asarray(distances, dtype=np.float64).reshape(-1)
+    rc = np.full(d.shape, np.nan)
+    for i, D in enumerate(d):
+        poses = np.array([[0.0, 0.0, 0.0], [float(D), 0.0, 0.0]])
+        bp = body_centroid(
+            camera,
+            poses,
+            0,
+            1,
+            robot_radius,
+            robot_height,
+            n_side=(160, 40),
+            n_top=(40, 160),
+            occluders=False,
+        )
+        rc[i] = float(np.hypot(bp.xy[0], bp.xy[1])) if bp.area_px > 0.0 else np.nan
+    rr = np.asarray(radius_for_ground_distance(d, camera.xi, reference_depth))
+    return rc, rr
