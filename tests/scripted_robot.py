@@ -28,7 +28,7 @@ from typing import Any
 import msgpack
 
 from omniform.bus import BusOptions, Keys, make_config
-from omniform.wire import CmdVel, WireError, decode_camera_frame, decode_clock, encode
+from omniform.wire import CameraFrame, CmdVel, WireError, decode_camera_frame, decode_clock, encode
 
 
 @dataclass
@@ -78,6 +78,7 @@ class ScriptedRobot:
         stop_after: int | None = None,
         malformed: bool = False,
         watch_all_cameras: bool = True,
+        keep_frames: bool = False,
     ) -> None:
         import zenoh
 
@@ -88,6 +89,8 @@ class ScriptedRobot:
         self.stop_after = stop_after
         self.malformed = malformed
         self.report = Report(robot=robot, role=role)
+        self.keep_frames = keep_frames
+        self.frames: list[CameraFrame] = []  # decoded frames, when keep_frames
         self.lock = threading.Lock()
         self.done = threading.Event()
         self.last_message = time.monotonic()
@@ -153,6 +156,8 @@ class ScriptedRobot:
                 self.report.frame_encodings.append(frame.encoding)
             if frame.robot != self.robot:
                 self.report.foreign_frames += 1
+            if self.keep_frames:
+                self.frames.append(frame)
         self._answer(frame.seq, frame.t)
 
     def _on_any_frame(self, sample: Any) -> None:

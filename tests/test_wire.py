@@ -457,3 +457,15 @@ def test_non_bytes_payloads_are_rejected() -> None:
     data = encode(CmdVel("r", 0, 0.0, 0.1, 0.2))
     assert decode_cmd_vel(bytearray(data)).v == pytest.approx(0.1)  # type: ignore[arg-type]
     assert decode_cmd_vel(memoryview(data)).omega == pytest.approx(0.2)  # type: ignore[arg-type]
+
+
+def test_hostile_payloads_are_wire_errors() -> None:
+    deep = b"\x91" * 100_000 + b"\xc0"  # a list nested 100000 deep
+    huge_bin_claim = b"\xc6\xff\xff\xff\xff"  # bin32 announcing 4 GiB, nothing behind it
+    dup = b"\x82\xa1v\x01\xa1v\x01"  # {"v": 1, "v": 1}
+    int_key = pack({1: 2})
+    ext = b"\xd4\x05\x00"  # an extension type
+    for dec in DECODERS.values():
+        for bad in (deep, huge_bin_claim, dup, int_key, ext, bytes(wire.MAX_MESSAGE_BYTES + 1)):
+            with pytest.raises(WireError):
+                dec(bad)

@@ -19,7 +19,9 @@ from scripted_robot import ScriptedRobot
 from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
 from omniform.deploy.scenario import Scenario, load_scenario
 from omniform.wire import decode_truth
-from omniform.world_sim.node import STATS_FILE, TRAJECTORY_FILE, WorldStats, run
+from omniform.world_sim.features import FeatureWorld
+from omniform.world_sim.node import STATS_FILE, TRAJECTORY_FILE, WorldStats, camera_for, run
+from omniform.world_sim.render import Renderer
 from omniform.world_sim.trajectory import Trajectory, read_trajectory
 
 zenoh = pytest.importorskip("zenoh")  # installed: a hard dependency; this only defers the import
@@ -407,6 +409,56 @@ def test_a_collision_halts_both_robots_and_is_reported(
     decoded = {t.tick: t for t in map(decode_truth, truths)}
     assert decoded[hit].collisions == (("leader", "f1"),)
     assert decoded[hit - 1].collisions == ()
+
+
+def test_frame_k_shows_the_poses_of_tick_k(sessions: tuple[Any, Any], tmp_path: Path) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=0.5, image=64)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.8)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.4, -0.6, keep_frames=True)
+    try:
+        WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0).join()
+    finally:
+        leader.close()
+        f1.close()
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    cam = camera_for(sc)
+    fw = FeatureWorld(cam, sc.world.robot_radius, sc.world.robot_height, 2, sc.world.seed)
+    assert [f.seq for f in f1.frames] == list(range(sc.world.steps))
+    for frame in f1.frames:
+        k = frame.seq
+        assert frame.t == pytest.approx(k * sc.world.dt)
+        assert (frame.width, frame.height, frame.focal_px) == (64, 64, cam.focal_px)
+        want = fw.observe(tr.poses[:, k, :], 1)  # the poses of tick k (file: 6 decimals)
+        assert frame.ids is not None and frame.uv is not None
+        np.testing.assert_array_equal(frame.ids, want.ids)
+        np.testing.assert_allclose(frame.uv, want.uv, atol=1e-3)
+        # robot points of the leader (label 0) are in the frame: the leader is in view
+        assert np.any(want.labels == 0)
+
+
+def test_mono8_frames_are_the_renderers_images(sessions: tuple[Any, Any], tmp_path: Path) -> None:
+    ws, rs = sessions
+    sc = scenario_in(tmp_path, duration=0.1, encoding="mono8", image=48)
+    keys = Keys(sc.world.name)
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.0, 0.0)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 0.0, 0.0, keep_frames=True)
+    try:
+        WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0).join()
+    finally:
+        leader.close()
+        f1.close()
+    assert len(f1.frames) == sc.world.steps == 2
+    poses = np.array([r.start for r in sc.robots])
+    want, _ = Renderer(camera_for(sc), sc.world.robot_radius, sc.world.robot_height, 3).render(
+        poses, 1
+    )
+    for frame in f1.frames:
+        assert frame.encoding == "mono8"
+        assert frame.image is not None
+        assert frame.image.shape == (48, 48)
+        np.testing.assert_array_equal(frame.image, want)  # nobody moved: the same image
 
 
 def test_bad_arguments_raise(sessions: tuple[Any, Any], tmp_path: Path) -> None:
