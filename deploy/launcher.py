@@ -75,6 +75,27 @@ class FollowerTelemetry:
     last_seq: int = -1
 
 
+ESTIMATE_COLUMNS = (
+    "robot",
+    "seq",
+    "t",
+    "ok",
+    "lost",
+    "x",
+    "y",
+    "r",
+    "alpha",
+    "d_x",
+    "d_y",
+    "u_v",
+    "u_omega",
+    "n_tracks",
+    "n_groups",
+    "perception_s",
+    "latency_s",
+)
+
+
 class Monitor:
     """The launcher's own subscriptions (callbacks on zenoh threads; data under a lock)."""
 
@@ -92,7 +113,17 @@ class Monitor:
             r.name: FollowerTelemetry() for r in scenario.followers
         }
         self.malformed = 0
+        self.estimates: list[tuple[Any, ...]] = []
         self._entities: list[Any] = []
+
+    def write_estimates(self, path: Path) -> None:
+        """Every telemetry message as one CSV row (what each follower believed, per frame)."""
+        with self.lock:
+            rows = sorted(self.estimates, key=lambda r: (r[0], r[1]))
+        lines = [",".join(ESTIMATE_COLUMNS)]
+        for r in rows:
+            lines.append(",".join(str(v) if isinstance(v, str | int) else f"{v:.6g}" for v in r))
+        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
     def attach(self, session: Any, keys: Keys) -> None:
         from omniform.robots.runtime import payload_bytes
@@ -144,6 +175,11 @@ class Monitor:
                         tel.stage_s.setdefault(k, []).append(v)
                 tel.n_tracks.append(est.n_tracks)
                 tel.n_groups.append(est.n_groups)
+                self.estimates.append(
+                    (est.robot, est.seq, est.t, int(est.ok), int(est.lost), *est.xy, *est.polar,
+                     *est.d, *est.u_f, est.n_tracks, est.n_groups, tm.get("perception", 0.0),
+                     tm.get("latency", 0.0))
+                )  # fmt: skip
 
         def on_alive(sample: Any) -> None:
             import zenoh
@@ -294,7 +330,7 @@ def launch(
     out.mkdir(parents=True, exist_ok=True)
     traj = out / "trajectory.csv"
     world_stats = out / "world_stats.json"
-    for stale in (traj, world_stats, out / "metrics.json", out / "telemetry.json"):
+    for stale in (traj, world_stats, out / "metrics.json", out / "telemetry.json"):  # old run
         stale.unlink(missing_ok=True)
     stream = stream if stream is not None else sys.stdout
     res = RunResult(out=out, trajectory=traj)
@@ -396,6 +432,7 @@ def _finish(sc: Scenario, res: RunResult, monitor: Monitor, plots: bool) -> None
     from omniform.deploy import report
 
     telemetry = {n: report.telemetry_summary(t) for n, t in monitor.telemetry.items()}
+    monitor.write_estimates(res.out / "estimates.csv")
     (res.out / "telemetry.json").write_text(json.dumps(telemetry, indent=2) + "\n")
     world_stats = report.read_world_stats(res.out / "world_stats.json")
     metrics: dict[str, Any] = {}

@@ -103,7 +103,7 @@ class Supervisor:
     def spawn(self, name: str, argv: Sequence[str], cwd: str | Path | None = None) -> Child:
         """Start ``argv`` as child ``name`` in its own process group, logging to a file."""
         log_path = self.log_dir / f"{name}.log"
-        fh = open(log_path, "ab")  # noqa: SIM115 - closed when the child is reaped
+        fh = open(log_path, "wb")  # noqa: SIM115 - closed when the child is reaped
         try:
             popen = subprocess.Popen(
                 list(argv),
