@@ -475,6 +475,7 @@ def run(
                 stats.frames_published += 1
 
         writer = TrajectoryWriter(out / TRAJECTORY_FILE, fsync=fsync)
+        warned_missed: set[str] = set()
         t0 = time.monotonic()
         try:
             k = 0
@@ -494,6 +495,13 @@ def run(
                             sources[n] = "ok"
                         else:
                             sources[n] = "missed" if n in seen else "none"
+                            if sources[n] == "missed" and n not in warned_missed:
+                                warned_missed.add(n)
+                                log.warning(
+                                    "tick %d: no command from %s within %.2f s: stopped "
+                                    "(further misses are counted in %s)",
+                                    k, n, lock_to, STATS_FILE,
+                                )  # fmt: skip
                 else:
                     inbox.begin_tick(k)
                     publish_tick(k)
