@@ -67,7 +67,7 @@ from omniform.wire import (
     encode,
 )
 from omniform.world_sim.trajectory import TrajectoryRow, TrajectoryWriter
-from omniform.world_sim.world import World
+from omniform.world_sim.world import TickReport, World
 
 __all__ = [
     "FrameSource",
@@ -281,6 +281,40 @@ class Inbox:
             self.waiting_tick = tick
             self.answers = {}
 
+    def lockstep_requests(self, tick: int) -> tuple[dict[str, tuple[float, float]], dict[str, str]]:
+        """Commands and their sources for ``tick``: ``ok`` (answered), ``missed`` (a robot that
+        was live at some point did not answer), ``none`` (never seen)."""
+        req: dict[str, tuple[float, float]] = {}
+        src: dict[str, str] = {}
+        with self.cond:
+            for n in self.names:
+                c = self.answers.get(n)
+                if c is not None and c.seq == tick:
+                    req[n] = (c.v, c.omega)
+                    src[n] = "ok"
+                else:
+                    src[n] = "missed" if n in self.ever_alive else "none"
+        return req, src
+
+    def realtime_requests(
+        self, tick: int, dt: float, watchdog: float
+    ) -> tuple[dict[str, tuple[float, float]], dict[str, str]]:
+        """Each robot's latest command at ``tick``: ``ok``, ``stale`` (older than ``watchdog``
+        sim seconds) or ``none`` (no command yet)."""
+        req: dict[str, tuple[float, float]] = {}
+        src: dict[str, str] = {}
+        with self.cond:
+            for n in self.names:
+                got = self.latest.get(n)
+                if got is None:
+                    src[n] = "none"
+                elif (tick - got[1]) * dt > watchdog + 1e-9:
+                    src[n] = "stale"
+                else:
+                    req[n] = (got[0].v, got[0].omega)
+                    src[n] = "ok"
+        return req, src
+
     def wait_answers(
         self, tick: int, expect: set[str], timeout: float, stop: threading.Event
     ) -> dict[str, CmdVel]:
@@ -338,6 +372,29 @@ def _finish_stats(stats: WorldStats, inbox: Inbox, world: World, dt: float) -> N
             stats.robots[n].late = inbox.late[n]
         stats.malformed_unknown_robot = inbox.malformed_unknown
     stats.halted = [n for i, n in enumerate(world.names) if world.halted[i]]
+
+
+def _record(
+    stats: WorldStats, rep: TickReport, names: tuple[str, ...], sources: dict[str, str]
+) -> list[TrajectoryRow]:
+    """Count one tick in ``stats`` (sources, saturations, new contacts) and give its rows."""
+    rows = []
+    for i, n in enumerate(names):
+        src = "halted" if rep.halted[i] else sources[n]
+        c = stats.robots[n]
+        setattr(c, src, getattr(c, src) + 1)
+        c.limited += int(rep.limited[i])
+        rows.append(_row(n, rep.poses[i], rep.applied[i], src))
+    new = rep.contacts.newly_halted
+    for a, b in rep.contacts.collisions:
+        if a in new or b in new:
+            stats.collisions.append((rep.tick, a, b))
+            log.warning("t=%.2f: %s and %s collided: both halted", rep.t, a, b)
+    for n in rep.contacts.exits:
+        if n in new:
+            stats.exits.append((rep.tick, n))
+            log.warning("t=%.2f: %s left the arena: halted", rep.t, n)
+    return rows
 
 
 def _matching(pub: Any) -> bool:
@@ -449,9 +506,9 @@ def run(
         while not stop.is_set():
             with inbox.cond:
                 missing = [n for n in names if n not in inbox.alive]
-            unmatched = [i for i in followers if names[i] not in missing and not _matching(
-                cam_pubs[i]
-            )]  # fmt: skip
+            unmatched = [
+                i for i in followers if names[i] not in missing and not _matching(cam_pubs[i])
+            ]
             if (not missing and not unmatched) or time.monotonic() >= deadline:
                 break
             stop.wait(0.02)
@@ -480,61 +537,26 @@ def run(
         try:
             k = 0
             while k < n_ticks and not stop.is_set():
-                requested: dict[str, Any] = {}
-                sources: dict[str, str] = {}
+                inbox.begin_tick(k)
+                publish_tick(k)
                 if clock == "lockstep":
-                    inbox.begin_tick(k)
-                    publish_tick(k)
                     expect = {names[i] for i in range(world.n) if not world.halted[i]}
-                    answers = inbox.wait_answers(k, expect, lock_to, stop)
-                    with inbox.cond:
-                        seen = set(inbox.ever_alive)
+                    inbox.wait_answers(k, expect, lock_to, stop)
+                    requested, sources = inbox.lockstep_requests(k)
                     for n in names:
-                        if n in answers:
-                            requested[n] = (answers[n].v, answers[n].omega)
-                            sources[n] = "ok"
-                        else:
-                            sources[n] = "missed" if n in seen else "none"
-                            if sources[n] == "missed" and n not in warned_missed:
-                                warned_missed.add(n)
-                                log.warning(
-                                    "tick %d: no command from %s within %.2f s: stopped "
-                                    "(further misses are counted in %s)",
-                                    k, n, lock_to, STATS_FILE,
-                                )  # fmt: skip
+                        if sources[n] == "missed" and n not in warned_missed:
+                            warned_missed.add(n)
+                            log.warning(
+                                "tick %d: no command from %s within %.2f s: stopped "
+                                "(further misses are counted in %s)",
+                                k, n, lock_to, STATS_FILE,
+                            )  # fmt: skip
+                    if stop.is_set() and len(requested) < len(names):
+                        break  # interrupted while waiting: do not record a half-answered tick
                 else:
-                    inbox.begin_tick(k)
-                    publish_tick(k)
-                    with inbox.cond:
-                        latest = dict(inbox.latest)
-                    for n in names:
-                        if n not in latest:
-                            sources[n] = "none"
-                        elif (k - latest[n][1]) * w.dt > wd + 1e-9:
-                            sources[n] = "stale"
-                        else:
-                            cmd = latest[n][0]
-                            requested[n] = (cmd.v, cmd.omega)
-                            sources[n] = "ok"
-                if stop.is_set() and clock == "lockstep" and len(requested) < len(names):
-                    break  # interrupted while waiting: do not record a half-answered tick
+                    requested, sources = inbox.realtime_requests(k, w.dt, wd)
                 rep = world.tick(requested)
-                rows = []
-                for i, n in enumerate(names):
-                    src = "halted" if rep.halted[i] else sources[n]
-                    c = stats.robots[n]
-                    setattr(c, src, getattr(c, src) + 1)
-                    c.limited += int(rep.limited[i])
-                    rows.append(_row(n, rep.poses[i], rep.applied[i], src))
-                writer.write_tick(rep.tick, rep.t, rows)
-                for a, b in rep.contacts.collisions:
-                    if a in rep.contacts.newly_halted or b in rep.contacts.newly_halted:
-                        stats.collisions.append((rep.tick, a, b))
-                        log.warning("t=%.2f: %s and %s collided: both halted", rep.t, a, b)
-                for n in rep.contacts.exits:
-                    if n in rep.contacts.newly_halted:
-                        stats.exits.append((rep.tick, n))
-                        log.warning("t=%.2f: %s left the arena: halted", rep.t, n)
+                writer.write_tick(rep.tick, rep.t, _record(stats, rep, names, sources))
                 truth_pub.put(
                     encode(
                         Truth(
