@@ -208,7 +208,7 @@ class TrackParams:
 
     gate_chi2: float = 18.47
     lost_after: float = 1.0
-    accel_noise: float = 1.5
+    accel_noise: float = 0.5
     position_noise: float = 0.01
     init_position_std: float = 0.03
     init_d_std: float = 0.25
@@ -316,11 +316,21 @@ class LeaderTrack:
         sol = np.linalg.solve(S, y[..., None])[..., 0]
         return np.asarray(np.einsum("ki,ki->k", y, sol))
 
-    def step(self, t: float, ego_rate: ArrayLike, z: ArrayLike, R: ArrayLike) -> TrackStep:
-        """Predict to ``t``, associate the candidate with the smallest Mahalanobis distance
-        inside the gate, update with it; coast if none; check the loss bound.
+    def step(
+        self,
+        t: float,
+        ego_rate: ArrayLike,
+        z: ArrayLike,
+        R: ArrayLike,
+        weight: ArrayLike | None = None,
+    ) -> TrackStep:
+        """Predict to ``t``, associate one candidate inside the gate, update with it; coast if
+        none; check the loss bound.
 
-        ``z (K, 4)``: candidates' ``(x_ref, y_ref, d_x, d_y)``; ``R (K, 4, 4)``; K may be 0."""
+        ``z (K, 4)``: candidates' ``(x_ref, y_ref, d_x, d_y)``; ``R (K, 4, 4)``; K may be 0.
+        Among the candidates inside the gate the one with the smallest ``m2 - 2 log(weight)``
+        is taken (``weight``: e.g. the group's track count, a prior that a robot yields more
+        tracks than a fragment of one; default: all equal, the nearest)."""
         self.predict(t, ego_rate)
         Z = np.asarray(z, dtype=np.float64).reshape(-1, 4)
         Rs = np.asarray(R, dtype=np.float64).reshape(-1, 4, 4)
@@ -334,7 +344,11 @@ class LeaderTrack:
             m2[finite] = self.mahalanobis2(Z[finite], Rs[finite])
         chosen = -1
         if len(Z) and float(np.min(m2)) <= self.params.gate_chi2:
-            chosen = int(np.argmin(m2))
+            wt = np.ones(len(Z)) if weight is None else np.asarray(weight, dtype=np.float64)
+            cost = np.where(
+                m2 <= self.params.gate_chi2, m2 - 2.0 * np.log(np.maximum(wt, 1e-9)), np.inf
+            )
+            chosen = int(np.argmin(cost))
             Rc = 0.5 * (Rs[chosen] + Rs[chosen].T)
             self.kf.update(Z[chosen].reshape(4, 1), R=Rc)
             self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)

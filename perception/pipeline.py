@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from omniform.deploy.scenario import RobotSpec, Scenario, WorldSpec
 from omniform.perception.camera import (
     CameraModel,
+    feedforward_matrix,
     interaction_matrix,
     polar_to_cartesian,
     project,
@@ -81,14 +82,20 @@ class PerceptionConfig:
         min_group_tracks: smallest group of moving tracks that counts as an object.
         gate_chi2: Mahalanobis gate (chi-square, 4 dof: position + feed-forward).
         lost_after: seconds without an associated group after which the leader is lost.
-        accel_noise: process noise of the leader track (calibrated units / s^2, 1 sigma).
+        accel_noise: process noise of the leader track: relative acceleration (m/s^2, 1 sigma),
+            mapped to calibrated units through G of (8) at the expected leader position.
+        init_d_std: initial uncertainty of the leader's relative velocity (m/s), mapped alike.
         reacquire: after a loss, re-initialise on the group nearest the desired position.
         self_mask_margin_px: margin added to the disc that masks the robot's own body.
         velocity_frames: L, the last frames over which image velocities and u_f are taken
             (u_f is estimated for each of the L - 1 steps; the reported u_f is the last one).
         reference: how a group's reference point is found, ``"midrange"`` (silhouette
             extremes, density-free) or ``"centroid"`` (centroid through the density table).
-        reference_bias_px: model allowance in the reference point's measurement noise.
+        reference_bias_px: model allowance in the reference point's measurement noise
+            (features frames).
+        image_bias_px: the same for rendered frames: KLT corners are sparse and uneven on a
+            robot's image, and some sit on its silhouette, so one frame's reference point
+            wanders by a few pixels as tracks come and go.
     """
 
     window: int = 10
@@ -103,12 +110,14 @@ class PerceptionConfig:
     min_group_tracks: int = 3
     gate_chi2: float = 18.47
     lost_after: float = 1.0
-    accel_noise: float = 1.5
+    accel_noise: float = 0.7
+    init_d_std: float = 0.5
     reacquire: bool = False
     self_mask_margin_px: float = 4.0
     velocity_frames: int = 4
     reference: str = "midrange"
     reference_bias_px: float = 0.5
+    image_bias_px: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -213,8 +222,19 @@ class FollowerPerception:
             border_px=cfg.lk_win / 2 + 2,
         )
         self._bodies: dict[str, BodyModel] = {}
+        # the filter works in calibrated units: metres/second of relative motion map to image
+        # velocity through G of (8) at the expected leader position (the start, else the
+        # desired one), so the noise levels are given in m/s^2 and m/s and scaled here
+        xy_s = self.initial_position()
+        if xy_s is None:
+            xy_s = polar_to_cartesian(np.array([robot.r_d, robot.alpha_d]))
+        G = feedforward_matrix(xy_s, camera.xi, -self.ref_depth)[:, :2]
+        g = float(np.linalg.svd(G, compute_uv=False)[0]) if np.all(np.isfinite(G)) else 1.0
         self.params = TrackParams(
-            gate_chi2=cfg.gate_chi2, lost_after=cfg.lost_after, accel_noise=cfg.accel_noise
+            gate_chi2=cfg.gate_chi2,
+            lost_after=cfg.lost_after,
+            accel_noise=cfg.accel_noise * g,
+            init_d_std=cfg.init_d_std * g,
         )
         self.history = TrackHistory(camera, cfg.window)
         self._klt: KLTTracker | None = None
@@ -399,8 +419,11 @@ class FollowerPerception:
                 refs = body.reference(Pg[:, F - L :, :].mean(axis=0))
             ref = refs[-1]
             if F >= 2 and stt > 0:
-                v_ref = np.einsum("f,fk->k", tc, refs) / stt
-                mf = np.einsum("f,nfk->k", tc, Pg[:, F - L :, :]) / stt / cnt
+                # per-track image velocities (L-frame slopes); their median is robust to the
+                # tracks on the silhouette, which partly follow the background behind it
+                vt = np.einsum("f,nfk->nk", tc, Pg[:, F - L :, :]) / stt
+                mf = np.median(vt, axis=0)
+                v_ref = body.velocity(c, mf)[0]
             else:
                 v_ref = np.zeros(2)
                 mf = np.zeros(2)
@@ -409,7 +432,11 @@ class FollowerPerception:
             groups.append(GroupInfo(g, cnt, c, to_polar(c), ref, mf, d))
             # measurement noise: the reference point of one frame has about the pixel noise
             # (two extreme tracks) plus a model allowance; its L-frame slope is the velocity
-            var_p = sigma**2 + (cfg.reference_bias_px / cam.focal_px) ** 2
+            # (two extreme tracks) plus the expected inset of the extremes of cnt tracks spread
+            # over the robot's image (~ extent / (cnt + 1)) plus a model allowance
+            inset = float(body.extent_at(np.hypot(ref[0], ref[1]))) / (cnt + 1)
+            bias_px = cfg.reference_bias_px if density == "surface" else cfg.image_bias_px
+            var_p = sigma**2 + inset**2 + (bias_px / cam.focal_px) ** 2
             var_d = 2.0 * sigma**2 / max(stt, 1e-12) + (0.1 * float(np.linalg.norm(d))) ** 2
             var_d += (0.02 * float(np.linalg.norm(Hl @ u_mean))) ** 2
             z_list.append(np.concatenate([ref, d]))
@@ -438,7 +465,7 @@ class FollowerPerception:
                 ego_rate = Hx @ u_f
                 Z = np.array(z_list).reshape(-1, 4)
                 R = np.array(r_list).reshape(-1, 4, 4)
-                res = self.track.step(t, ego_rate, Z, R)
+                res = self.track.step(t, ego_rate, Z, R, [gr.n_tracks for gr in groups])
                 chosen, ok = res.chosen, res.ok
             xy = self.track.xy
             d = self.track.d

@@ -207,7 +207,7 @@ class KLTTracker:
         self.fb = float(fb_threshold_px)
         self.redetect_fraction = float(redetect_fraction)
         self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-        self._prev_pyr: list[U8] | None = None
+        self._prev_pyr: U8 | None = None
         self._pts = np.zeros((0, 2), dtype=np.float32)
         self._ids = np.zeros(0, dtype=np.int64)
         self._next_id = 0
@@ -254,7 +254,8 @@ class KLTTracker:
     def track(self, image: ArrayLike) -> tuple[IntArray, FloatArray]:
         cv2 = self._cv2
         img = self._check(image)
-        _, pyr = cv2.buildOpticalFlowPyramid(img, self.win, self.levels)
+        # (the Python binding takes images, not prebuilt pyramids: each call builds its own)
+        pyr = img
         if self._prev_pyr is not None and len(self._pts):
             p0 = self._pts.reshape(-1, 1, 2)
             p1, st, _ = cv2.calcOpticalFlowPyrLK(

@@ -194,16 +194,18 @@ class FeatureSequence:
         for k in range(len(poses) - 1):
             pose = poses[k + 1]
             body = self.bodies[k]
-            c, s = math.cos(pose[2]), math.sin(pose[2])
+            ct, st = float(math.cos(pose[2])), float(math.sin(pose[2]))
             w = np.stack(
                 [
-                    pose[0] + c * body[:, 0] - s * body[:, 1],
-                    pose[1] + s * body[:, 0] + c * body[:, 1],
+                    pose[0] + ct * body[:, 0] - st * body[:, 1],
+                    pose[1] + st * body[:, 0] + ct * body[:, 1],
                     body[:, 2],
                 ],
                 axis=1,
             )
-            normal = np.stack([c * body[:, 0] - s * body[:, 1], s * body[:, 0] + c * body[:, 1]], 1)
+            normal = np.stack(
+                [ct * body[:, 0] - st * body[:, 1], st * body[:, 0] + ct * body[:, 1]], 1
+            )
             side = body[:, 2] < HEIGHT - 1e-9
             vis = ~side | (np.sum(normal * (viewer[:2] - w[:, :2]), axis=1) > 0.0)
             ql = to_local(w, viewer)

@@ -1,0 +1,252 @@
+"""FollowerPerception end to end in-process (no network): synthetic features, the world
+simulator's features frames and rendered frames; the leader's image position and d against the
+truth, keeping its own leader among several robots, loss, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from perception_synth import FeatureSequence
+
+from omniform.deploy.scenario import RobotSpec, WorldSpec, load_scenario
+from omniform.perception import camera as cm
+from omniform.perception.pipeline import (
+    FollowerPerception,
+    LeaderEstimate,
+    PerceptionConfig,
+    PerceptionError,
+)
+from omniform.robots.unicycle import leader_feedforward, relative_pose, step
+from omniform.world_sim.features import FeatureWorld
+from omniform.world_sim.render import Renderer
+
+DT = 0.05
+WORLD = WorldSpec()
+
+
+def _truth(poses: np.ndarray, u: np.ndarray, viewer: int, target: int, xi: float):
+    """Exact reference point (calibrated) and d of ``target`` in ``viewer``'s image."""
+    rd = WORLD.reference_depth
+    rel = relative_pose(poses[target], poses[viewer])
+    xy = cm.project(np.array([[rel[0], rel[1], -rd]]), xi)[0][0]
+    F = leader_feedforward(poses[target], poses[viewer], u[target, 0], u[target, 1])
+    d = cm.feedforward_matrix(xy, xi, -rd) @ np.array([F[0], F[1], u[target, 1]])
+    return xy, d
+
+
+def _run(
+    observe,
+    perc: FollowerPerception,
+    poses: np.ndarray,
+    u: np.ndarray,
+    viewer: int,
+    target: int,
+    xi: float,
+    frames: int,
+    image: bool = False,
+) -> tuple[np.ndarray, np.ndarray, list[LeaderEstimate], list]:
+    """Drive everyone with constant ``u``; return per-frame (px error, d error), estimates and
+    the truth labels of the associated group's tracks."""
+    errs: list[float] = []
+    derrs: list[float] = []
+    ests: list[LeaderEstimate] = []
+    chosen_truth: list[list[int] | None] = []
+    f = perc.camera.focal_px
+    for k in range(frames):
+        t = k * DT
+        obs = observe(poses, k)
+        est = perc.process_image(obs, t) if image else perc.process_features(obs.ids, obs.uv, t)
+        xy, d = _truth(poses, u, viewer, target, xi)
+        ests.append(est)
+        errs.append(float(np.linalg.norm(est.xy - xy)) * f)
+        derrs.append(float(np.linalg.norm(est.d - d)))
+        if not image and perc.last is not None and perc.last.chosen >= 0:
+            g = perc.last.groups[perc.last.chosen]
+            lab = dict(zip(obs.ids.tolist(), obs.labels.tolist(), strict=True))
+            members = perc.last.ids[perc.last.labels == g.label]
+            chosen_truth.append([lab.get(int(i), -9) for i in members])
+        else:
+            chosen_truth.append(None)
+        poses = np.array([step(poses[i], u[i], DT) for i in range(len(poses))])
+    return np.array(errs), np.array(derrs), ests, chosen_truth
+
+
+def _perception(xi: float, poses: np.ndarray, viewer: int, target: int, noise: float):
+    cam = cm.CameraModel.for_image(xi, 512, 512, WORLD.mount_height)
+    world = WorldSpec(xi=xi)
+    robot = RobotSpec(name="f", role="follower", start=tuple(poses[viewer]), follows="l")
+    cfg = PerceptionConfig(pixel_noise=max(noise, 0.3))
+    return cam, FollowerPerception(cam, world, robot, cfg, leader_start=tuple(poses[target]))
+
+
+POSES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.5, 1.5, -1.2]])  # leader, viewer, other
+U = np.array([[0.5, 0.1], [0.45, 0.05], [0.4, 0.6]])
+
+
+@pytest.mark.parametrize("xi", [0.0, 1.0])
+def test_synthetic_features(xi: float) -> None:
+    """Own synthetic scene (camera.project of body and ground points, independent of the world
+    simulator), 1 px noise: after the window fills, every frame is a gated leader estimate; the
+    reference point within 5 px (the sparse body points' silhouette bias is ~3 px) and d within
+    25% of |d| (median)."""
+    rng = np.random.default_rng(0)
+    seq = FeatureSequence(rng, xi)
+    poses = POSES[[1, 0, 2]]  # viewer first
+    u = U[[1, 0, 2]]
+    _, perc = _perception(xi, poses, 0, 1, 1.0)
+
+    def observe(p, k):
+        return seq.observe(p, k * DT, 1.0)
+
+    errs, derrs, ests, _ = _run(observe, perc, poses, u, 0, 1, xi, 60)
+    assert all(e.ok and not e.lost for e in ests[12:])
+    assert np.median(errs[12:]) < 5.0
+    d_mag = np.linalg.norm(_truth(poses, u, 0, 1, xi)[1])
+    assert np.median(derrs[12:]) < 0.25 * d_mag
+    e = ests[-1]
+    assert e.xy.shape == e.polar.shape == e.d.shape == e.d_polar.shape == e.u_f.shape == (2,)
+    assert {"track", "segment", "ego", "filter", "total"} <= set(e.timings)
+    np.testing.assert_allclose(e.polar, cm.to_polar(e.xy))
+    # the follower's own (v, omega) from the background (13)
+    np.testing.assert_allclose(e.u_f, u[0], atol=0.03)
+
+
+@pytest.mark.parametrize("xi", [0.0, 0.5, 0.8, 1.0])
+def test_world_features_frames(xi: float) -> None:
+    """The world simulator's FeatureWorld frames (1 px noise): reference point within 3 px
+    (median; FeatureWorld's body points sit inside the silhouette, a ~2 px bias), d within 25%,
+    u_f within 0.04 (median)."""
+    cam, perc = _perception(xi, POSES, 1, 0, 1.0)
+    fw = FeatureWorld(cam, WORLD.robot_radius, WORLD.robot_height, 3, seed=3)
+    rng = np.random.default_rng(1)
+
+    def observe(p, k):
+        return fw.observe(p, 1, 1.0, rng)
+
+    errs, derrs, ests, truth = _run(observe, perc, POSES, U, 1, 0, xi, 60)
+    assert all(e.ok and not e.lost for e in ests[15:])
+    assert np.median(errs[15:]) < 3.0
+    d_mag = np.linalg.norm(_truth(POSES, U, 1, 0, xi)[1])
+    assert np.median(derrs[15:]) < 0.25 * d_mag
+    # u_f is the one-step estimate (13): per frame within 0.1, median within 0.04 (xi = 0: 1 px
+    # is 0.05 calibrated units, a one-step flow noise of ~1.4 /s per track)
+    uerr = np.abs(np.array([e.u_f for e in ests[15:]]) - U[1])
+    assert uerr.max() < 0.1
+    assert np.median(uerr, axis=0).max() < 0.04
+    # the associated group is the leader's (label 0) in every frame
+    for members in truth[15:]:
+        assert members is not None and np.mean(np.array(members) == 0) > 0.9
+
+
+def test_keeps_its_own_leader_when_two_cross() -> None:
+    """Paper-line roles: the viewer (Follower2) tracks Follower1, not the leader, while their
+    images cross (FeatureWorld, occlusions included)."""
+    xi = 1.0
+    # 0: leader, 1: follower1 (the target), 2: follower2 (the viewer)
+    poses = np.array([[1.9, -0.7, 0.6], [1.0, 0.6, -0.5], [0.0, 0.0, 0.0]])
+    u = np.array([[0.5, 0.0], [0.5, 0.0], [0.2, 0.0]])
+    cam, perc = _perception(xi, poses, 2, 1, 0.5)
+    fw = FeatureWorld(cam, WORLD.robot_radius, WORLD.robot_height, 3, seed=5)
+    rng = np.random.default_rng(2)
+
+    def bearing(p, a):
+        rel = relative_pose(p[a], p[2])
+        return math.atan2(rel[1], rel[0])
+
+    # the bearings of the two robots swap order during the run: their images cross
+    p_end = poses.copy()
+    for _ in range(60):
+        p_end = np.array([step(p_end[i], u[i], DT) for i in range(3)])
+    assert (bearing(poses, 1) - bearing(poses, 0)) * (bearing(p_end, 1) - bearing(p_end, 0)) < 0
+
+    def observe(p, k):
+        return fw.observe(p, 2, 0.5, rng)
+
+    errs, _, ests, truth = _run(observe, perc, poses, u, 2, 1, xi, 60)
+    assert not any(e.lost for e in ests)
+    assert np.median(errs[12:]) < 3.0
+    assert np.max(errs[12:]) < 10.0
+    for members in truth[12:]:
+        if members is not None:  # coasting frames have no group
+            assert np.mean(np.array(members) == 1) > 0.9
+    assert sum(m is not None for m in truth[12:]) >= 40
+
+
+def test_lost_when_the_leader_disappears() -> None:
+    """The leader leaves the view (its points are no longer observed): the track coasts, then is
+    declared lost after ``lost_after`` and stays lost."""
+    xi = 1.0
+    cam, perc = _perception(xi, POSES, 1, 0, 0.5)
+    fw = FeatureWorld(cam, WORLD.robot_radius, WORLD.robot_height, 3, seed=3)
+    rng = np.random.default_rng(3)
+    poses = POSES.copy()
+    lost_at = None
+    for k in range(80):
+        t = k * DT
+        fr = fw.observe(poses, 1, 0.5, rng)
+        if k >= 30:  # the leader vanishes
+            keep = fr.labels != 0
+            est = perc.process_features(fr.ids[keep], fr.uv[keep], t)
+        else:
+            est = perc.process_features(fr.ids, fr.uv, t)
+        if 15 <= k < 30:
+            assert est.ok
+        if est.lost and lost_at is None:
+            lost_at = t
+        if lost_at is not None:
+            assert est.lost and not est.ok
+        poses = np.array([step(poses[i], U[i], DT) for i in range(3)])
+    assert lost_at is not None
+    assert (
+        30 * DT + perc.config.lost_after <= lost_at + 1e-9 <= 30 * DT + perc.config.lost_after + 0.2
+    )
+
+
+def test_rendered_frames() -> None:
+    """Rendered mono8 frames through KLT (paper-line geometry, xi = 1): the leader is tracked in
+    every frame once the window is full; the reference point within 12 px (median; the
+    texture's corners are sparse on a robot, so the silhouette extremes are inside it) and d
+    within 50% of |d|."""
+    xi = 1.0
+    cam, perc = _perception(xi, POSES, 1, 0, 0.3)
+    rnd = Renderer(cam, WORLD.robot_radius, WORLD.robot_height, seed=3)
+
+    def observe(p, k):
+        return rnd.render(p, 1)[0]
+
+    errs, derrs, ests, _ = _run(observe, perc, POSES, U, 1, 0, xi, 40, image=True)
+    assert sum(e.ok for e in ests[15:]) >= 0.9 * len(ests[15:])
+    assert not any(e.lost for e in ests)
+    assert np.median(errs[15:]) < 12.0
+    d_mag = np.linalg.norm(_truth(POSES, U, 1, 0, xi)[1])
+    assert np.median(derrs[15:]) < 0.5 * d_mag
+    assert ests[-1].n_tracks >= 150
+
+
+def test_from_scenario_and_bad_input() -> None:
+    sc = load_scenario("paper-line")
+    perc = FollowerPerception.from_scenario(sc, "follower2")
+    # the initial position is Follower1's start seen from Follower2's start
+    xy0 = perc.initial_position()
+    assert xy0 is not None
+    rel = relative_pose(sc.robot("follower1").start, sc.robot("follower2").start)
+    np.testing.assert_allclose(
+        xy0, cm.project(np.array([[rel[0], rel[1], -sc.world.reference_depth]]), 1.0)[0][0]
+    )
+    with pytest.raises(PerceptionError, match="not a follower"):
+        FollowerPerception.from_scenario(sc, "leader")
+    est = perc.process_features(np.zeros(0, np.int32), np.zeros((0, 2), np.float32), 0.0)
+    assert not est.ok and not est.lost
+    np.testing.assert_allclose(est.xy, xy0)
+    with pytest.raises(PerceptionError, match=r"\(M, 2\)"):
+        perc.process_features(np.zeros(3, np.int32), np.zeros((2, 2), np.float32), 0.1)
+    with pytest.raises(PerceptionError, match="uint8"):
+        perc.process_image(np.zeros((4, 4), np.uint8), 0.2)
+    with pytest.raises(PerceptionError, match="after"):
+        perc.process_features(np.zeros(0, np.int32), np.zeros((0, 2), np.float32), 0.0)
+    with pytest.raises(PerceptionError, match="method"):
+        FollowerPerception(
+            perc.camera, sc.world, sc.robot("follower1"), PerceptionConfig(method="x")
+        )
