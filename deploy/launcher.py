@@ -106,6 +106,7 @@ class Monitor:
         self.ever_alive: set[str] = set()
         self.tick = -1
         self.t = 0.0
+        self.done = False  # the world's clock said the run is over
         self.poses: dict[str, tuple[float, float, float]] = {}
         self.collisions: set[tuple[str, str]] = set()
         self.exits: set[str] = set()
@@ -181,6 +182,19 @@ class Monitor:
                      tm.get("latency", 0.0))
                 )  # fmt: skip
 
+        def on_clock(sample: Any) -> None:
+            from omniform.wire import WireError, decode_clock
+
+            try:
+                clock = decode_clock(payload_bytes(sample))
+            except WireError:
+                with self.lock:
+                    self.malformed += 1
+                return
+            if clock.state == "done":
+                with self.lock:
+                    self.done = True
+
         def on_alive(sample: Any) -> None:
             import zenoh
 
@@ -194,6 +208,7 @@ class Monitor:
 
         self._entities = [
             session.declare_subscriber(keys.truth, on_truth),
+            session.declare_subscriber(keys.clock, on_clock),
             session.declare_subscriber(keys.all_estimates, on_estimate),
             session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True),
         ]
@@ -382,11 +397,15 @@ def launch(
                 res.timed_out = True
                 res.problems.append(f"wall-clock timeout after {wall_budget:g} s")
                 break
+            with monitor.lock:
+                over = monitor.done
             for c in robots:
-                if not c.running and c.name not in res.died:
-                    res.died[c.name] = int(c.poll() or 0)
+                rc = c.poll()
+                # leaving after the world's "done" with status 0 is the normal end
+                if rc is not None and c.name not in res.died and not (over and rc == 0):
+                    res.died[c.name] = int(rc)
                     res.problems.append(
-                        f"robot {c.name} died at sim t={monitor.t:.2f} s (exit {c.poll()})"
+                        f"robot {c.name} died at sim t={monitor.t:.2f} s (exit {rc})"
                     )
             progress.update(monitor.t, now - t_world, monitor.formation_errors())
             time.sleep(0.05)

@@ -34,6 +34,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="give up after this many wall seconds without a message (default 30)",
     )
+    parser.add_argument(
+        "--coast",
+        type=float,
+        default=None,
+        metavar="S",
+        help="follower: seconds to drive on the leader track's prediction when a frame has no "
+        "fresh estimate (default 0.5; 0 = stop on every such frame)",
+    )
     parser.add_argument("--verbose", "-v", action="store_true", help="log at INFO level")
     add_bus_arguments(parser)
 
@@ -75,6 +83,11 @@ def run_cli(args: argparse.Namespace) -> int:
         from omniform.robots.leader import serve as serve_leader
 
         return serve_leader(scenario, args.name, conf, bounds)
+    from omniform.robots.follower import DEFAULT_COAST
     from omniform.robots.follower import serve as serve_follower
 
-    return serve_follower(scenario, args.name, conf, bounds)
+    coast = DEFAULT_COAST if args.coast is None else args.coast
+    if not coast >= 0:
+        print("error: --coast must be >= 0", file=sys.stderr)
+        return 2
+    return serve_follower(scenario, args.name, conf, bounds, coast=coast)

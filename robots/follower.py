@@ -62,6 +62,9 @@ __all__ = [
 
 log = logging.getLogger("omniform.follower")
 
+DEFAULT_COAST = 0.5
+"""Seconds the process serves frames without a fresh estimate from the track's prediction."""
+
 
 class FollowerError(ValueError):
     """The named robot is not a follower of the scenario."""
@@ -165,6 +168,10 @@ class FollowerNode:
         name: this follower.
         perception_factory / controller_factory: injectable for unit tests (defaults: the real
             pipeline and ``control.make_controller``).
+        coast: seconds a frame without a fresh gated estimate (``ok`` false, ``lost`` false)
+            may be served from the leader track's prediction after the last fresh one; beyond
+            that, and always with ``coast = 0``, such a frame gives a stop. A lost leader is
+            always a stop.
     """
 
     def __init__(
@@ -173,6 +180,7 @@ class FollowerNode:
         name: str,
         perception_factory: PerceptionFactory | None = None,
         controller_factory: ControllerFactory | None = None,
+        coast: float = DEFAULT_COAST,
     ) -> None:
         robot = scenario.robot(name)
         if robot.role != "follower":
@@ -187,7 +195,21 @@ class FollowerNode:
         self.last_seq = -1
         self.last_t: float | None = None
         self.stats = NodeStats()
-        self.stats.extra.update(frames=0, lost=0, not_ok=0, camera_changed=0)
+        self.stats.extra.update(frames=0, lost=0, not_ok=0, coasted=0, camera_changed=0)
+        if not (math.isfinite(coast) and coast >= 0.0):
+            raise FollowerError(f"coast={coast!r} must be a finite number of seconds >= 0")
+        self.coast = coast
+        self.last_ok_t: float | None = None
+
+    def _may_coast(self, est: Any, xy: Any, d: Any, t: float) -> bool:
+        """Whether a frame without a fresh gated measurement may still be served from the
+        leader track's prediction: not lost, finite, and at most ``coast`` s since the last
+        fresh one (``coast = 0``: never, every such frame is a stop)."""
+        if est is None or self.last_ok_t is None or self.coast <= 0.0:
+            return False
+        if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(d))):
+            return False
+        return t - self.last_ok_t <= self.coast + 1e-9
 
     def prepare(self, camera: CameraModel) -> None:
         """Build the perception for ``camera`` now (imports, lifted rays, filters), so that the
@@ -267,10 +289,14 @@ class FollowerNode:
             self.stats.extra["lost"] += 1
             self.controller.reset()
             v, omega, reason = 0.0, 0.0, "leader lost"
-        elif not ok:
+        elif not ok and not self._may_coast(est, xy, d, frame.t):
             self.stats.extra["not_ok"] += 1
             v, omega, reason = 0.0, 0.0, "no fresh estimate"
         else:
+            if ok:
+                self.last_ok_t = frame.t
+            else:
+                self.stats.extra["coasted"] += 1
             c = self.controller.command(xy, d, dt)
             v, omega, reason = float(c.v), float(c.omega), str(getattr(c, "reason", ""))
             if not (math.isfinite(v) and math.isfinite(omega)):  # never move on garbage
@@ -387,11 +413,17 @@ def run(
     return stats
 
 
-def serve(scenario: Scenario, name: str, conf: Any, bounds: LoopBounds | None = None) -> int:
+def serve(
+    scenario: Scenario,
+    name: str,
+    conf: Any,
+    bounds: LoopBounds | None = None,
+    coast: float = DEFAULT_COAST,
+) -> int:
     """Open a session from ``conf`` and run the follower ``name``; exit status."""
     import zenoh
 
-    node = FollowerNode(scenario, name)
+    node = FollowerNode(scenario, name, coast=coast)
     w = scenario.world
     # warm start: the camera the scenario describes (the first frame confirms or replaces it)
     node.prepare(CameraModel.for_image(w.xi, w.image_size[0], w.image_size[1], w.mount_height))

@@ -258,6 +258,35 @@ def test_not_ok_or_non_finite_estimate_gives_a_stop() -> None:
     assert out is not None and out.stopped and not ctl.calls
 
 
+def test_coasting_on_the_track_prediction_is_bounded_in_time() -> None:
+    script: dict[int, FakeEstimate] = {}
+
+    def scripted(t: float) -> FakeEstimate:
+        return script[round(t / 0.05)]
+
+    n, _, ctl = node(scripted)
+    assert n.coast == pytest.approx(0.5)
+    pred = np.array([0.55, 0.05])
+    for k in range(16):
+        fresh = k == 0
+        script[k] = FakeEstimate(k * 0.05, ok=fresh, lost=k == 15, xy=pred, d=np.zeros(2))
+    outs = [n.on_payload(frame(seq=k)) for k in range(16)]
+    assert all(o is not None for o in outs)
+    moving = [k for k, o in enumerate(outs) if o is not None and not o.stopped]
+    # the fresh frame and 0.5 s of prediction after it (ticks 1..10) drive, then stops
+    assert moving == list(range(11))
+    assert len(ctl.calls) == 11 and n.stats.extra["coasted"] == 10
+    assert n.stats.extra["not_ok"] == 4 and n.stats.extra["lost"] == 1
+    # no fresh estimate ever: never moves (nothing to coast on), whatever the coast time
+    n2, _, ctl2 = node(lambda t: FakeEstimate(t, ok=False, lost=False, xy=pred, d=np.zeros(2)))
+    for k in range(5):
+        out = n2.on_payload(frame(seq=k))
+        assert out is not None and out.stopped
+    assert not ctl2.calls
+    with pytest.raises(FollowerError):
+        FollowerNode(scenario(), "follower1", lambda *a: FakePerception(ok_estimate), coast=-1.0)
+
+
 def test_follower_drops_other_robots_old_frames_and_camera_changes() -> None:
     n, _, _ = node()
     assert n.on_payload(frame(robot="follower2", seq=1)) is None
