@@ -223,13 +223,12 @@ def test_sigkill_of_the_world_loses_at_most_the_last_tick(
 ) -> None:
     name = unique("kill")
     sc_path = write_scenario(tmp_path / "s.toml", name, duration=500.0)
+    lead = spawn_robot(group, router, name, "leader", "leader", tmp_path / "l.json", "--v", "0.5")
+    fol = spawn_robot(group, router, name, "f1", "follower", tmp_path / "f.json", "--v", "0.2")
+    world = spawn_world(group, router, sc_path, tmp_path / "out")
+    # this process opens its session only after the last spawn (never fork after opening one)
     watcher = TruthWatcher(router, name)
     try:
-        lead = spawn_robot(
-            group, router, name, "leader", "leader", tmp_path / "l.json", "--v", "0.5"
-        )
-        fol = spawn_robot(group, router, name, "f1", "follower", tmp_path / "f.json", "--v", "0.2")
-        world = spawn_world(group, router, sc_path, tmp_path / "out")
         deadline = time.monotonic() + 60
         while watcher.last_tick < 30 and time.monotonic() < deadline:
             time.sleep(0.01)
