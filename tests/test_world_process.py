@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import sys
 import threading
 import time
@@ -279,6 +280,22 @@ def test_world_cli_rejects_bad_input(tmp_path: Path) -> None:
         p = g.spawn(omniform_cmd("world", str(bad), "--out", str(tmp_path)))
         assert p.wait(STARTUP) == 2
         assert any("xi" in line for line in p.stderr)
+
+
+def test_router_cli_rejects_bad_input_and_a_busy_port() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy, ProcGroup() as g:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        cases = [
+            (g.spawn(omniform_cmd("router")), 2, "--listen"),
+            (g.spawn(omniform_cmd("router", "--mode", "client", "--listen", "tcp/127.0.0.1:1")),
+             2, "router"),
+            (g.spawn(omniform_cmd("router", "--listen", f"tcp/127.0.0.1:{port}")), 1, "cannot"),
+        ]  # fmt: skip
+        for p, rc, text in cases:
+            assert p.wait(STARTUP) == rc, p.output()
+            assert any(text in line for line in p.stderr), p.output()
 
 
 def alive(pid: int) -> bool:
