@@ -172,9 +172,14 @@ def test_killed_follower_stops_and_the_run_fails(workdir: Path) -> None:
         s = tr.sources[tr.index(name)][k_dead:-1]
         assert np.mean(s == "ok") > 0.98, name
     lead = tr.pose("leader")
-    assert lead[-1, 0] - lead[k_dead, 0] > 0.25 * (tr.t[-1] - tr.t[k_dead])
+    moved = lead[-1, 0] - lead[k_dead, 0]
+    assert moved > 0.25 * (tr.t[-1] - tr.t[k_dead])  # 0.3 m/s scheduled
+    # "left" keeps following: it moves with the leader and keeps it near its place in the
+    # image (the precision of the formation is the first test's business)
+    left = tr.pose("left")
+    assert left[-1, 0] - left[k_dead, 0] > 0.8 * moved
     errs = formation_errors(traj, sc_path)["left"]
-    assert np.abs(errs[-20:, 0]).max() < 5.0 and np.abs(errs[-20:, 1]).max() < 0.10
+    assert np.abs(errs[-20:, 0]).max() < 10.0 and np.abs(errs[-20:, 1]).max() < 0.5
     metrics = json.loads((out / "metrics.json").read_text())
     assert "right" in metrics["run"]["died"]
     assert metrics["run"]["status"] != 0
