@@ -88,6 +88,7 @@ class BodyModel:
         flow_spread: ``(K,)`` relative difference of the image motion of the robot's top and
             bottom points under one rigid motion, ``1 - lambda_top / lambda_bottom`` (motion goes
             as ``1 / lambda``): how differently tracks on one robot may move.
+        slope: ``(K,)`` ``d r_reference / d r_centroid`` (for :meth:`velocity`).
         r_reference: ``(K,)`` radius of the reference point (body centre) at the same distance.
         extent: ``(K,)`` image size (largest span, calibrated) of the robot there.
         distance: ``(K,)`` the ground distances tabulated (m).
@@ -99,6 +100,7 @@ class BodyModel:
     distance: FloatArray
     r_midrange: FloatArray
     flow_spread: FloatArray
+    slope: FloatArray
 
     @classmethod
     def build(
@@ -140,8 +142,15 @@ class BodyModel:
         lam_t = d_top + xi * np.hypot(Ds, d_top)
         lam_b = d_bot + xi * np.hypot(Ds, d_bot)
         spread = 1.0 - lam_t / lam_b
+        r_f = np.array(rf)[keep]
         return cls(
-            r_c[keep], np.array(rf)[keep], np.array(ex)[keep], Ds[keep], r_m[keep], spread[keep]
+            r_c[keep],
+            r_f,
+            np.array(ex)[keep],
+            Ds[keep],
+            r_m[keep],
+            spread[keep],
+            np.gradient(r_f, r_c[keep]),
         )
 
     def spread_at(self, r: ArrayLike) -> FloatArray:
@@ -181,8 +190,7 @@ class BodyModel:
         safe = np.where(r > 0, r, 1.0)
         er = c / safe[:, None]
         et = np.stack([-er[:, 1], er[:, 0]], axis=1)
-        slope = np.gradient(self.r_reference, self.r_centroid)
-        k_rad = np.interp(r, self.r_centroid, slope)
+        k_rad = np.interp(r, self.r_centroid, self.slope)
         k_tan = np.interp(r, self.r_centroid, self.r_reference) / safe
         fr = np.sum(f * er, axis=1)
         ft = np.sum(f * et, axis=1)

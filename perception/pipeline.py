@@ -103,8 +103,8 @@ class PerceptionConfig:
     max_tracks: int = 300
     min_track_distance_px: float = 7.0
     quality_level: float = 0.01
-    lk_win: int = 15
-    lk_levels: int = 3
+    lk_win: int = 11
+    lk_levels: int = 2
     fb_threshold_px: float = 1.0
     pixel_noise: float = 0.5
     min_group_tracks: int = 3
@@ -373,39 +373,46 @@ class FollowerPerception:
                 labels = np.zeros(n, dtype=np.int64)
         timings["segment"] = time.perf_counter() - ts
 
-        # --- ego-motion (13) from the background, for each of the last L - 1 steps
+        # --- ego-motion (13) from the background: the last step (reported, and the filter's
+        # control input), and the L-frame image velocities (for d, consistent with the groups')
         te = time.perf_counter()
         L = min(F, cfg.velocity_frames)
-        u_steps: list[FloatArray] = []
         bg = labels == 0
+        u_f = self._u_f
+        u_mean = u_f
+        tl = win.times[F - L :] if F >= 2 else win.times
+        tc = tl - tl.mean()
+        stt = float(np.sum(tc * tc))
         if F >= 2 and int(bg.sum()) >= 3:
             Pb = win.positions[bg]
-            for j in range(F - L + 1, F):
-                dt_j = float(win.times[j] - win.times[j - 1])
-                flow = (Pb[:, j, :] - Pb[:, j - 1, :]) / dt_j
-                mid = 0.5 * (Pb[:, j, :] + Pb[:, j - 1, :])
+            dt_l = float(win.times[-1] - win.times[-2])
+            pairs = [((Pb[:, -1, :] - Pb[:, -2, :]) / dt_l, 0.5 * (Pb[:, -1, :] + Pb[:, -2, :]))]
+            if L > 2:
+                vb = np.einsum("f,nfk->nk", tc, Pb[:, F - L :, :]) / stt
+                pairs.append((vb, Pb[:, F - L :, :].mean(axis=1)))
+            fits: list[FloatArray] = []
+            for flow, mid in pairs:
                 try:
-                    ego = estimate_ego_motion(
-                        mid,
-                        flow,
-                        cam.xi,
-                        -cam.mount_height,
-                        method="huber",
-                        sigma_floor=max(sigma, 1e-6) / dt_j,
+                    fits.append(
+                        estimate_ego_motion(
+                            mid,
+                            flow,
+                            cam.xi,
+                            -cam.mount_height,
+                            method="huber",
+                            sigma_floor=max(sigma, 1e-6) / dt_l,
+                            iterations=3,
+                        ).u_f
                     )
-                    u_steps.append(ego.u_f)
                 except EgoMotionError:
-                    continue
-        u_f = u_steps[-1] if u_steps else self._u_f
-        u_mean = np.mean(u_steps, axis=0) if u_steps else u_f
+                    fits.append(self._u_f)
+            u_f = fits[0]
+            u_mean = fits[-1]
         self._u_f = u_f
         # --- groups: centroid, reference point, mean flow, measured d (14)
         groups: list[GroupInfo] = []
         z_list: list[FloatArray] = []
         r_list: list[FloatArray] = []
-        tl = win.times[F - L :] if F >= 2 else win.times
-        tc = tl - tl.mean()
-        stt = float(np.sum(tc * tc))
         for g in range(1, int(labels.max(initial=0)) + 1):
             m = labels == g
             cnt = int(m.sum())

@@ -187,8 +187,8 @@ class KLTTracker:
         max_tracks: int = 300,
         min_distance_px: float = 7.0,
         quality_level: float = 0.01,
-        lk_win: int = 15,
-        lk_levels: int = 3,
+        lk_win: int = 11,
+        lk_levels: int = 2,
         fb_threshold_px: float = 1.0,
         redetect_fraction: float = 0.9,
     ) -> None:
@@ -206,7 +206,7 @@ class KLTTracker:
         self.levels = int(lk_levels)
         self.fb = float(fb_threshold_px)
         self.redetect_fraction = float(redetect_fraction)
-        self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+        self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)
         self._prev_pyr: U8 | None = None
         self._pts = np.zeros((0, 2), dtype=np.float32)
         self._ids = np.zeros(0, dtype=np.int64)
