@@ -276,7 +276,8 @@ def test_robot_whose_token_goes_away_is_stopped_without_waiting(
     wt = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0)
     try:
         deadline = time.monotonic() + 20
-        while f1.report.last_seq < 4 and time.monotonic() < deadline:
+        # f1 answers ticks 0-2 only: once it has seen frame 3 the world waits for its answer
+        while f1.report.last_seq < 3 and time.monotonic() < deadline:
             time.sleep(0.01)
         t_gone = time.monotonic()
         f1.close()  # its token disappears while the world waits for its answer
@@ -284,7 +285,8 @@ def test_robot_whose_token_goes_away_is_stopped_without_waiting(
     finally:
         leader.close()
     K = sc.world.steps
-    assert time.monotonic() - t_gone < 5.0  # the world did not sit out its lockstep timeout
+    # the world did not sit out its 5 s lockstep timeout (the 40 ticks take well under 2 s)
+    assert time.monotonic() - t_gone < 2.5
     tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
     f = tr.index("f1")
     assert (tr.sources[f, 3:K] == "missed").all()
