@@ -27,6 +27,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -320,8 +321,12 @@ def world_argv(scenario_file: str, endpoint: str, out: Path) -> list[str]:
     return omniform_argv("world", scenario_file, "--connect", endpoint, "--out", str(out))
 
 
-def robot_argv(role: str, name: str, scenario_file: str, endpoint: str) -> list[str]:
-    return omniform_argv("robot", role, name, scenario_file, "--connect", endpoint)
+def robot_argv(
+    role: str, name: str, scenario_file: str, endpoint: str, follower_args: Sequence[str] = ()
+) -> list[str]:
+    """A robot process' command line (``follower_args`` go to followers only)."""
+    extra = list(follower_args) if role == "follower" else []
+    return omniform_argv("robot", role, name, scenario_file, "--connect", endpoint, *extra)
 
 
 def _on_sigterm(signum: int, frame: FrameType | None) -> None:
@@ -338,8 +343,10 @@ def launch(
     plots: bool = True,
     stream: IO[str] | None = None,
     startup_timeout: float = 90.0,
+    follower_args: Sequence[str] = (),
 ) -> RunResult:
-    """Run a scenario end to end (see the module docstring); never leaves a child behind."""
+    """Run a scenario end to end (see the module docstring); never leaves a child behind.
+    ``follower_args``: extra ``omniform robot follower`` flags (``--coast``, ``--perception``)."""
     sc = load_scenario(scenario_arg)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -372,7 +379,8 @@ def launch(
         session = zenoh.open(make_config(BusOptions(mode="client", connect=(endpoint,))))
         monitor.attach(session, keys)
         for r in sc.robots:
-            robots.append(sup.spawn(r.name, robot_argv(r.role, r.name, source, endpoint)))
+            argv = robot_argv(r.role, r.name, source, endpoint, follower_args)
+            robots.append(sup.spawn(r.name, argv))
         names = {r.name for r in sc.robots}
         deadline = time.monotonic() + startup_timeout
         while True:
@@ -520,6 +528,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="wall-clock limit of the whole run (default 20 x duration + 120 s)",
     )
+    parser.add_argument(
+        "--coast",
+        type=float,
+        default=None,
+        metavar="S",
+        help="followers: seconds to drive on the leader track's prediction (see omniform robot)",
+    )
+    parser.add_argument(
+        "--perception",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="followers: PerceptionConfig override, e.g. reacquire=true (repeatable)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress, no summary")
 
@@ -534,7 +556,28 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.timeout is not None and not args.timeout > 0:
         print("error: --timeout must be > 0", file=sys.stderr)
         return EXIT_USAGE
-    res = launch(sc.source, out, timeout=args.timeout, quiet=args.quiet, plots=not args.no_plots)
+    follower_args: list[str] = []
+    if getattr(args, "coast", None) is not None:
+        follower_args += ["--coast", str(args.coast)]
+    perception = list(getattr(args, "perception", []) or [])
+    for item in perception:
+        follower_args += ["--perception", item]
+    if perception:
+        from omniform.robots.follower import FollowerError, perception_config
+
+        try:
+            perception_config({k: v for k, _, v in (i.partition("=") for i in perception)})
+        except FollowerError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    res = launch(
+        sc.source,
+        out,
+        timeout=args.timeout,
+        quiet=args.quiet,
+        plots=not args.no_plots,
+        follower_args=follower_args,
+    )
     for p in res.problems:
         print(f"omniform run: {p}", file=sys.stderr)
     return res.status

@@ -42,6 +42,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="follower: seconds to drive on the leader track's prediction when a frame has no "
         "fresh estimate (default 0.5; 0 = stop on every such frame)",
     )
+    parser.add_argument(
+        "--perception",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="follower: override a PerceptionConfig field, e.g. reacquire=true (repeatable)",
+    )
     parser.add_argument("--verbose", "-v", action="store_true", help="log at INFO level")
     add_bus_arguments(parser)
 
@@ -83,11 +90,23 @@ def run_cli(args: argparse.Namespace) -> int:
         from omniform.robots.leader import serve as serve_leader
 
         return serve_leader(scenario, args.name, conf, bounds)
-    from omniform.robots.follower import DEFAULT_COAST
+    from omniform.robots.follower import DEFAULT_COAST, FollowerError, perception_config
     from omniform.robots.follower import serve as serve_follower
 
     coast = DEFAULT_COAST if args.coast is None else args.coast
     if not coast >= 0:
         print("error: --coast must be >= 0", file=sys.stderr)
         return 2
-    return serve_follower(scenario, args.name, conf, bounds, coast=coast)
+    overrides: dict[str, str] = {}
+    for item in args.perception:
+        key, sep, val = item.partition("=")
+        if not sep or not key:
+            print(f"error: --perception {item!r} must be FIELD=VALUE", file=sys.stderr)
+            return 2
+        overrides[key.strip()] = val.strip()
+    try:
+        perception_config(overrides)
+    except FollowerError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return serve_follower(scenario, args.name, conf, bounds, coast=coast, perception=overrides)

@@ -24,8 +24,8 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -113,9 +113,52 @@ ControllerFactory = Callable[[RobotSpec, WorldSpec], Controller]
 
 def default_perception(camera: CameraModel, scenario: Scenario, robot: RobotSpec) -> Perception:
     """The real pipeline (tracking, segmentation, Kalman leader track, feed-forward)."""
-    from omniform.perception.pipeline import FollowerPerception
+    return configured_perception({})(camera, scenario, robot)
 
-    return FollowerPerception.from_scenario(scenario, robot.name, camera=camera)
+
+def perception_config(overrides: Mapping[str, str]) -> Any:
+    """``PerceptionConfig`` with fields overridden from strings (``{"reacquire": "true"}``),
+    each converted to the type of the field's default; FollowerError names a bad one."""
+    from omniform.perception.pipeline import PerceptionConfig
+
+    base = PerceptionConfig()
+    known = {f.name: getattr(base, f.name) for f in fields(base)}
+    changes: dict[str, Any] = {}
+    for key, text in overrides.items():
+        if key not in known:
+            raise FollowerError(f"perception: unknown field {key!r} ({', '.join(known)})")
+        default = known[key]
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                changes[key] = text.lower() in ("true", "1")
+            elif isinstance(default, int):
+                changes[key] = int(text)
+            elif isinstance(default, float):
+                changes[key] = float(text)
+            else:
+                changes[key] = text
+        except ValueError:
+            raise FollowerError(
+                f"perception: {key}={text!r} is not a {type(default).__name__}"
+            ) from None
+    try:
+        return replace(base, **changes)
+    except ValueError as exc:
+        raise FollowerError(f"perception: {exc}") from exc
+
+
+def configured_perception(overrides: Mapping[str, str]) -> PerceptionFactory:
+    """A perception factory with ``PerceptionConfig`` overrides (validated at once)."""
+    config = perception_config(overrides)
+
+    def make(camera: CameraModel, scenario: Scenario, robot: RobotSpec) -> Perception:
+        from omniform.perception.pipeline import FollowerPerception
+
+        return FollowerPerception.from_scenario(scenario, robot.name, camera=camera, config=config)
+
+    return make
 
 
 def default_controller(robot: RobotSpec, world: WorldSpec) -> Controller:
@@ -419,11 +462,13 @@ def serve(
     conf: Any,
     bounds: LoopBounds | None = None,
     coast: float = DEFAULT_COAST,
+    perception: Mapping[str, str] | None = None,
 ) -> int:
-    """Open a session from ``conf`` and run the follower ``name``; exit status."""
+    """Open a session from ``conf`` and run the follower ``name``; exit status.
+    ``perception``: ``PerceptionConfig`` overrides as strings."""
     import zenoh
 
-    node = FollowerNode(scenario, name, coast=coast)
+    node = FollowerNode(scenario, name, configured_perception(perception or {}), coast=coast)
     w = scenario.world
     # warm start: the camera the scenario describes (the first frame confirms or replaces it)
     node.prepare(CameraModel.for_image(w.xi, w.image_size[0], w.image_size[1], w.mount_height))
