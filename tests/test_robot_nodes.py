@@ -496,3 +496,17 @@ def test_leader_run_answers_clock_ticks() -> None:
     th.join(5.0)
     assert not th.is_alive() and result[0].exit_reason == "done"
     assert [decode_cmd_vel(d).seq for _, d in sess.published] == [0, 1, 2]
+
+
+def test_perception_overrides_are_typed_and_checked() -> None:
+    from omniform.robots.follower import perception_config
+
+    cfg = perception_config({"reacquire": "true", "window": "8", "gate_chi2": "12.5"})
+    assert cfg.reacquire is True and cfg.window == 8 and cfg.gate_chi2 == pytest.approx(12.5)
+    assert perception_config({}).reacquire is False
+    with pytest.raises(FollowerError, match="unknown field"):
+        perception_config({"no_such_field": "1"})
+    with pytest.raises(FollowerError, match="window"):
+        perception_config({"window": "eight"})
+    with pytest.raises(FollowerError, match="reacquire"):
+        perception_config({"reacquire": "maybe"})
