@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "DEFAULT_KEEP_ALIVE",
+    "DEFAULT_LEASE_MS",
     "BusError",
     "BusOptions",
     "Keys",
@@ -25,6 +27,12 @@ __all__ = [
 ]
 
 MODES = ("peer", "client", "router")
+
+# Link lease: a session that hears nothing from its peer for this long closes the link, which
+# undeclares the peer's subscriptions and liveliness tokens. Zenoh's default is 10 s; 2 s with a
+# keep-alive every 0.5 s notices a frozen or cut-off process in about 2 s.
+DEFAULT_LEASE_MS = 2000
+DEFAULT_KEEP_ALIVE = 4
 
 
 class BusError(ValueError):
@@ -41,6 +49,9 @@ class BusOptions:
         listen: endpoints to listen on.
         config: optional Zenoh JSON5 config file, applied first; the flags override it.
         multicast_scouting: off unless asked for (tests and defaults stay on loopback).
+        lease_ms: link lease in ms; None: :data:`DEFAULT_LEASE_MS`, or the config file's.
+        keep_alive: keep-alive messages per lease; None: :data:`DEFAULT_KEEP_ALIVE`, or the
+            config file's.
     """
 
     mode: str = "client"
@@ -48,8 +59,14 @@ class BusOptions:
     listen: tuple[str, ...] = ()
     config: Path | None = None
     multicast_scouting: bool = False
+    lease_ms: int | None = None
+    keep_alive: int | None = None
 
     def __post_init__(self) -> None:
+        if self.lease_ms is not None and not 100 <= self.lease_ms <= 3_600_000:
+            raise BusError(f"lease {self.lease_ms} ms must be in [100, 3600000]")
+        if self.keep_alive is not None and not 1 <= self.keep_alive <= 100:
+            raise BusError(f"keep_alive {self.keep_alive} must be in [1, 100]")
         if self.mode not in MODES:
             raise BusError(f"mode {self.mode!r} must be one of {', '.join(MODES)}")
         for ep in (*self.connect, *self.listen):
@@ -67,6 +84,10 @@ class BusOptions:
             out += ["--listen", ep]
         if self.config is not None:
             out += ["--config", str(self.config)]
+        if self.lease_ms is not None:
+            out += ["--lease-ms", str(self.lease_ms)]
+        if self.keep_alive is not None:
+            out += ["--keep-alive", str(self.keep_alive)]
         return out
 
 
@@ -93,6 +114,20 @@ def add_bus_arguments(parser: argparse.ArgumentParser, default_mode: str = "clie
         help="endpoint to listen on (repeatable)",
     )
     g.add_argument("--config", "-c", type=Path, default=None, help="zenoh JSON5 config file")
+    g.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        metavar="MS",
+        help=f"link lease: a silent peer is dropped after MS ms (default {DEFAULT_LEASE_MS})",
+    )
+    g.add_argument(
+        "--keep-alive",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"keep-alive messages per lease (default {DEFAULT_KEEP_ALIVE})",
+    )
 
 
 def options_from_args(args: argparse.Namespace) -> BusOptions:
@@ -102,6 +137,8 @@ def options_from_args(args: argparse.Namespace) -> BusOptions:
         connect=tuple(args.connect),
         listen=tuple(args.listen),
         config=args.config,
+        lease_ms=getattr(args, "lease_ms", None),
+        keep_alive=getattr(args, "keep_alive", None),
     )
 
 
@@ -116,6 +153,14 @@ def make_config(opts: BusOptions) -> Any:
     if opts.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
+    lease, keep_alive = opts.lease_ms, opts.keep_alive
+    if opts.config is None:  # with a config file, its own values stand unless flags are given
+        lease = DEFAULT_LEASE_MS if lease is None else lease
+        keep_alive = DEFAULT_KEEP_ALIVE if keep_alive is None else keep_alive
+    if lease is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease)))
+    if keep_alive is not None:
+        conf.insert_json5("transport/link/tx/keep_alive", json.dumps(int(keep_alive)))
     return conf
 
 

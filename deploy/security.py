@@ -1,0 +1,375 @@
+"""Access control generated from a scenario: the network itself enforces "followers do not talk".
+
+One Zenoh router is the only way between the processes; it authenticates every client (TLS with
+a private CA, optionally mutual TLS, plus a user name and password) and filters every message
+with Zenoh 1.x ``access_control`` rules, **default deny**. Flows are the router's view of one
+client: ``ingress`` is what the client sends to the router, ``egress`` what the router sends to
+the client. Per principal (one user name each):
+
+=============  ==========================================================================
+principal      allowed
+=============  ==========================================================================
+follower F     subscribe + receive ``robot/F/camera`` and ``sim/clock`` (the clock only says
+               when the run is over); put ``robot/F/cmd_vel`` and ``robot/F/estimate``;
+               liveliness token ``alive/F``. Nothing of any other robot, never the truth.
+leader L       subscribe + receive ``sim/clock``; put ``robot/L/cmd_vel``; token ``alive/L``.
+world          put every follower's ``camera``, ``sim/clock`` and ``sim/truth`` (the only one
+               that may); subscribe + receive every robot's ``cmd_vel``, the robots'
+               liveliness and the camera subscriptions (it waits for them to be matched).
+observer       (optional, the launcher / a recorder) subscribe + receive ``sim/truth``,
+               ``sim/clock``, every ``estimate`` and the liveliness; publish nothing.
+=============  ==========================================================================
+
+Everything else (another robot's keys, the admin space ``@/**``, queries, keys of another world)
+is denied. A subject binds a user name, and with mutual TLS also the certificate's common name
+(both must match: a stolen password without the robot's key, or the key without the password,
+gets nothing), and the TLS link protocol.
+
+:func:`router_config` / :func:`client_config` build complete Zenoh JSON5 configs (plain dicts;
+:func:`dump_json5` writes them) that load with ``zenoh.Config.from_json5``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import secrets
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from omniform.bus import DEFAULT_KEEP_ALIVE, DEFAULT_LEASE_MS, Keys
+from omniform.deploy.scenario import Scenario
+
+__all__ = [
+    "FLOWS",
+    "MESSAGES",
+    "ROLES",
+    "Grant",
+    "Principal",
+    "SecurityError",
+    "TlsFiles",
+    "access_control",
+    "client_config",
+    "dump_json5",
+    "grants",
+    "make_passwords",
+    "principals",
+    "read_credentials",
+    "router_config",
+    "write_credentials",
+]
+
+ROLES = ("world", "leader", "follower", "observer")
+FLOWS = ("ingress", "egress")
+MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+_USER_RX = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+class SecurityError(ValueError):
+    """A principal, credential or TLS setting that cannot make a valid secured config."""
+
+
+@dataclass(frozen=True)
+class Principal:
+    """One authenticated identity: a user name (also the certificate's common name with mTLS).
+
+    Attributes:
+        user: the user name (``[A-Za-z0-9_.-]``, 1-64 characters; no ``:``, it separates the
+            password in the router's credentials file).
+        role: ``world``, ``leader``, ``follower`` or ``observer``.
+        robot: the robot it speaks for (leader/follower), else None.
+    """
+
+    user: str
+    role: str
+    robot: str | None = None
+
+    def __post_init__(self) -> None:
+        if not _USER_RX.match(self.user):
+            raise SecurityError(f"user name {self.user!r} must match {_USER_RX.pattern}")
+        if self.role not in ROLES:
+            raise SecurityError(f"role {self.role!r} must be one of {', '.join(ROLES)}")
+        if (self.role in ("leader", "follower")) != (self.robot is not None):
+            raise SecurityError(f"principal {self.user!r}: a robot name iff leader/follower")
+
+
+@dataclass(frozen=True)
+class Grant:
+    """An allow rule: these ``messages`` in this ``flow`` on these key expressions."""
+
+    flow: str
+    messages: tuple[str, ...]
+    key_exprs: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if self.flow not in FLOWS:
+            raise SecurityError(f"flow {self.flow!r} must be ingress or egress")
+        bad = [m for m in self.messages if m not in MESSAGES]
+        if bad or not self.messages:
+            raise SecurityError(f"unknown or no ACL messages {bad}")
+        if not self.key_exprs:
+            raise SecurityError("a grant needs at least one key expression")
+
+
+def principals(scenario: Scenario, observer: bool = True) -> tuple[Principal, ...]:
+    """The world, one principal per robot (user = robot name) and optionally an observer."""
+    out = [Principal("world", "world")]
+    out += [Principal(r.name, r.role, r.name) for r in scenario.robots]
+    if observer:
+        out.append(Principal("observer", "observer"))
+    users = [p.user for p in out]
+    dup = sorted({u for u in users if users.count(u) > 1})
+    if dup:
+        raise SecurityError(f"robot names {dup} clash with the world/observer user names")
+    return tuple(out)
+
+
+def grants(scenario: Scenario, who: Principal, keys: Keys | None = None) -> tuple[Grant, ...]:
+    """Everything ``who`` may do (the rest is denied)."""
+    k = keys or Keys(scenario.world.name)
+    if who.role == "follower":
+        name = str(who.robot)
+        if name not in scenario.names or scenario.robot(name).role != "follower":
+            raise SecurityError(f"{name!r} is not a follower of {scenario.source}")
+        inputs = (k.camera(name), k.clock)
+        return (
+            Grant("ingress", ("declare_subscriber",), inputs),
+            Grant("egress", ("put",), inputs),
+            Grant("ingress", ("put",), (k.cmd_vel(name), k.estimate(name))),
+            Grant("ingress", ("liveliness_token",), (k.alive(name),)),
+        )
+    if who.role == "leader":
+        name = str(who.robot)
+        if name not in scenario.names or scenario.robot(name).role != "leader":
+            raise SecurityError(f"{name!r} is not a leader of {scenario.source}")
+        return (
+            Grant("ingress", ("declare_subscriber",), (k.clock,)),
+            Grant("egress", ("put",), (k.clock,)),
+            Grant("ingress", ("put",), (k.cmd_vel(name),)),
+            Grant("ingress", ("liveliness_token",), (k.alive(name),)),
+        )
+    if who.role == "world":
+        frames = tuple(k.camera(r.name) for r in scenario.followers)
+        cmds = tuple(k.cmd_vel(r.name) for r in scenario.robots)
+        alive = (k.all_alive,)
+        return (
+            Grant("ingress", ("put",), (*frames, k.clock, k.truth)),
+            # its subscriptions: every robot's cmd_vel (one wildcard subscriber) + liveliness
+            Grant("ingress", ("declare_subscriber",), (k.all_cmd_vel,)),
+            Grant("egress", ("put",), cmds),
+            Grant("ingress", ("declare_liveliness_subscriber", "liveliness_query"), alive),
+            Grant("egress", ("liveliness_token", "reply"), alive),
+            # the followers' camera subscriptions, so it sees its frame publishers matched
+            Grant("egress", ("declare_subscriber",), (*frames, k.clock, k.truth)),
+        )
+    # observer: read-only
+    reads = (k.truth, k.clock, k.all_estimates)
+    return (
+        Grant("ingress", ("declare_subscriber",), reads),
+        Grant(
+            "egress",
+            ("put",),
+            (k.truth, k.clock, *(k.estimate(r.name) for r in scenario.followers)),
+        ),
+        Grant("ingress", ("declare_liveliness_subscriber", "liveliness_query"), (k.all_alive,)),
+        Grant("egress", ("liveliness_token", "reply"), (k.all_alive,)),
+    )
+
+
+def access_control(
+    scenario: Scenario,
+    who: Sequence[Principal] | None = None,
+    keys: Keys | None = None,
+    match_cert_names: bool = True,
+    tls_only: bool = True,
+) -> dict[str, Any]:
+    """The ``access_control`` section: rules per principal, one subject per principal (user
+    name, + certificate common name with ``match_cert_names``, + link protocol ``tls`` with
+    ``tls_only``), one policy tying them; ``default_permission: deny``."""
+    people = tuple(who) if who is not None else principals(scenario)
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for p in people:
+        ids = []
+        for i, g in enumerate(grants(scenario, p, keys)):
+            rid = f"{p.user}-{i}-{g.flow}"
+            ids.append(rid)
+            rules.append(
+                {
+                    "id": rid,
+                    "permission": "allow",
+                    "flows": [g.flow],
+                    "messages": list(g.messages),
+                    "key_exprs": list(g.key_exprs),
+                }
+            )
+        subject: dict[str, Any] = {"id": f"subject-{p.user}", "usernames": [p.user]}
+        if match_cert_names:
+            subject["cert_common_names"] = [p.user]
+        if tls_only:
+            subject["link_protocols"] = ["tls"]
+        subjects.append(subject)
+        policies.append({"id": f"policy-{p.user}", "rules": ids, "subjects": [f"subject-{p.user}"]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# credentials
+
+
+def make_passwords(users: Iterable[str], nbytes: int = 24) -> dict[str, str]:
+    """A fresh random password per user (``secrets``; URL-safe, no ``:``)."""
+    out = {}
+    for u in users:
+        if not _USER_RX.match(u):
+            raise SecurityError(f"user name {u!r} must match {_USER_RX.pattern}")
+        out[u] = secrets.token_urlsafe(nbytes)
+    return out
+
+
+def write_credentials(path: str | Path, passwords: Mapping[str, str]) -> Path:
+    """The router's ``dictionary_file``: one ``user:password`` per line, mode 0600."""
+    p = Path(path)
+    lines = []
+    for u, pw in passwords.items():
+        if not _USER_RX.match(u) or not pw or any(c in pw for c in ":\n\r"):
+            raise SecurityError(f"bad credential for {u!r} (no ':' or newline in passwords)")
+        lines.append(f"{u}:{pw}")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.touch(mode=0o600, exist_ok=True)
+    p.chmod(0o600)
+    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return p
+
+
+def read_credentials(path: str | Path) -> dict[str, str]:
+    """Read a ``user:password`` dictionary file back."""
+    out: dict[str, str] = {}
+    for i, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        user, sep, pw = line.partition(":")
+        if not sep or not pw:
+            raise SecurityError(f"{path}:{i}: expected user:password")
+        out[user] = pw
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# whole configs
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM paths as the *target* machine sees them (absolute paths are safest: Zenoh resolves
+    relative ones against the process' working directory, not the config file)."""
+
+    ca: str
+    cert: str | None = None
+    key: str | None = None
+
+    def __post_init__(self) -> None:
+        if (self.cert is None) != (self.key is None):
+            raise SecurityError("give both a certificate and its key, or neither")
+
+
+def _transport(lease_ms: int, keep_alive: int) -> dict[str, Any]:
+    if not (lease_ms >= 100 and 1 <= keep_alive <= 100):
+        raise SecurityError("lease must be >= 100 ms and keep_alive in [1, 100]")
+    return {"lease": int(lease_ms), "keep_alive": int(keep_alive)}
+
+
+def router_config(
+    scenario: Scenario,
+    listen: Sequence[str],
+    tls: TlsFiles,
+    credentials_file: str,
+    *,
+    mtls: bool = True,
+    who: Sequence[Principal] | None = None,
+    keys: Keys | None = None,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    keep_alive: int = DEFAULT_KEEP_ALIVE,
+) -> dict[str, Any]:
+    """A complete secured router config: TLS listeners only, user/password dictionary, mTLS
+    (clients must show a certificate of the same CA), the scenario's ACL, short lease."""
+    if not listen or any(not ep.startswith("tls/") for ep in listen):
+        raise SecurityError(f"a secured router listens on tls/ endpoints only, got {list(listen)}")
+    if tls.cert is None or tls.key is None:
+        raise SecurityError("the router needs its certificate and key")
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "protocols": ["tls"],
+                "tls": {
+                    "root_ca_certificate": tls.ca,
+                    "listen_certificate": tls.cert,
+                    "listen_private_key": tls.key,
+                    "enable_mtls": bool(mtls),
+                },
+                "tx": _transport(lease_ms, keep_alive),
+            },
+            "auth": {"usrpwd": {"dictionary_file": credentials_file}},
+        },
+        "adminspace": {"permissions": {"read": False, "write": False}},
+        "access_control": access_control(scenario, who, keys, match_cert_names=mtls),
+    }
+
+
+def client_config(
+    connect: Sequence[str],
+    tls: TlsFiles,
+    user: str | None,
+    password: str | None,
+    *,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    keep_alive: int = DEFAULT_KEEP_ALIVE,
+) -> dict[str, Any]:
+    """A secured client config (robot, world or observer): TLS to the router with the CA,
+    the client certificate for mTLS if given, and its user name + password."""
+    if not connect or any(not ep.startswith("tls/") for ep in connect):
+        raise SecurityError(f"a secured client connects to tls/ endpoints, got {list(connect)}")
+    tls_conf: dict[str, Any] = {"root_ca_certificate": tls.ca}
+    if tls.cert is not None:
+        tls_conf.update(enable_mtls=True, connect_certificate=tls.cert, connect_private_key=tls.key)
+    conf: dict[str, Any] = {
+        "mode": "client",
+        "connect": {"endpoints": list(connect)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {"protocols": ["tls"], "tls": tls_conf, "tx": _transport(lease_ms, keep_alive)}
+        },
+    }
+    if user is not None:
+        if password is None:
+            raise SecurityError(f"user {user!r} needs a password")
+        conf["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
+    return conf
+
+
+def dump_json5(conf: Mapping[str, Any], header: str = "") -> str:
+    """The config as JSON5 text (JSON is JSON5), with ``//`` comment lines on top."""
+    lines = [f"// {h}".rstrip() for h in header.splitlines()] if header else []
+    return "\n".join([*lines, json.dumps(conf, indent=2)]) + "\n"
