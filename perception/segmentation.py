@@ -332,8 +332,8 @@ def _group_moving(
     span: float,
     kappa: float,
     sigma: float,
-    thr: float,
-    rms_thr: float,
+    sig_t: FloatArray,
+    rms_thr_t: FloatArray,
     F: int,
     extent: Callable[[FloatArray], FloatArray] | float,
     motion_tolerance: Callable[[FloatArray], FloatArray] | float,
@@ -350,8 +350,9 @@ def _group_moving(
        under steady formation flight, at high noise) form objects among themselves only with a
        tighter link distance and a group-level significance test; scattered false candidates on
        the ground neither form objects nor bridge two robots (they are never linked to seeds).
-    3. *Growth*: a remaining track near an object joins it when the object's median flow explains
-       its flow over the window better than the ground model (likelihood ratio).
+    3. *Growth*: a remaining track near an object joins it when the object's motion (one affine
+       map per frame fitted to its members, or their median flow for small objects) explains its
+       motion over the window better than the ground model (likelihood ratio).
     """
     n = T.shape[0]
     labels = np.zeros(n, dtype=np.int64)
@@ -366,9 +367,10 @@ def _group_moving(
         if callable(motion_tolerance)
         else np.full(n, float(motion_tolerance))
     )
-    strong = ((resid_motion > thr) | (rms > rms_thr)) & valid
-    weak = (resid_motion > 2.45 * kappa * sigma) & valid & ~strong
-    exp_rms = sigma * math.sqrt(2.0 * max(F - 2, 1) / F)
+    # per-track noise sig_t (radial bands), its rms threshold rms_thr_t
+    strong = ((resid_motion > 3.72 * kappa * sig_t) | (rms > rms_thr_t)) & valid
+    weak = (resid_motion > 2.45 * kappa * sig_t) & valid & ~strong
+    rms_fac = math.sqrt(2.0 * max(F - 2, 1) / F)
     nxt = 1
     groups: list[IntArray] = []
     for cand, frac, z in ((strong, link_fraction, 3.72), (weak, 0.5 * link_fraction, 4.5)):
@@ -385,9 +387,12 @@ def _group_moving(
         rc = np.zeros(nc)
         np.add.at(rc, comp, rms[mv] ** 2)
         rc = np.sqrt(rc / np.maximum(sizes, 1))
+        sg = np.zeros(nc)
+        np.add.at(sg, comp, sig_t[mv])
+        sg = sg / np.maximum(sizes, 1)
         root = np.sqrt(np.maximum(sizes, 1))
-        significant = (mean_slope > z * kappa * sigma / root) | (
-            rc > exp_rms * (1.0 + 3.0 / (root * math.sqrt(max(F - 2, 1))))
+        significant = (mean_slope > z * kappa * sg / root) | (
+            rc > sg * rms_fac * (1.0 + 3.0 / (root * math.sqrt(max(F - 2, 1))))
         )
         for c in np.flatnonzero((sizes >= min_group) & significant):
             groups.append(mv[comp == c])
@@ -436,15 +441,28 @@ def _group_moving(
     for g, mem in enumerate(groups, start=1):
         if len(free) == 0:
             break
-        cen = T[mem, -1, :].mean(axis=0)
-        reach = 0.75 * float(np.max(ext_all[mem])) + 3.0 * sigma
-        near = free[np.sum((T[free, -1, :] - cen) ** 2, axis=1) <= reach * reach]
+        # candidates: free tracks within half a robot's image size of a member
+        reach = 0.5 * float(np.max(ext_all[mem])) + 3.0 * sigma
+        dmin = np.min(np.sum((T[free, -1, None, :] - T[None, mem, -1, :]) ** 2, axis=-1), axis=1)
+        near = free[dmin <= reach * reach]
         if len(near) == 0:
             continue
-        med = median_flow(mem)
-        dg = Zc[:, near] - med[:, None]
-        ss_group = np.sum(dg.real**2 + dg.imag**2, axis=0)
-        join = near[ss_group < ss_ground[near]]
+        if len(mem) >= 6:
+            # the object's motion as one affine map per frame of the tracks' mean positions
+            # (points of one robot move nearly affinely: their height, hence their parallax,
+            # goes with their image radius), fitted to the members by least squares
+            Tm = T[mem]
+            X = np.concatenate([Tm.mean(axis=1), np.ones((len(mem), 1))], axis=1)
+            Pm, *_ = np.linalg.lstsq(X, Tm.reshape(len(mem), -1), rcond=None)
+            Xc = np.concatenate([T[near].mean(axis=1), np.ones((len(near), 1))], axis=1)
+            dg2 = T[near].reshape(len(near), -1) - Xc @ Pm
+            ss_group = np.sum(dg2 * dg2, axis=1)
+        else:
+            med = median_flow(mem)
+            dg = Zc[:, near] - med[:, None]
+            ss_group = np.sum(dg.real**2 + dg.imag**2, axis=0)
+        # prior odds of 20:1 that a track inside an object's image reach is on it
+        join = near[ss_group < ss_ground[near] + 2.0 * sig_t[near] ** 2 * math.log(20.0)]
         labels[join] = g
         free = np.setdiff1d(free, join, assume_unique=True)
     # relabel by decreasing size
@@ -555,6 +573,9 @@ def segment_ground_motion(
     src = G0
     sigma = sig_floor
     thr = 0.0
+    sig_t = np.full(n, sigma)
+    rms_thr_t = np.full(n, math.inf)
+    r_last = np.hypot(T[:, -1, 0], T[:, -1, 1])
     moving = ~valid
     resid_motion = np.zeros(n)
     rms = np.zeros(n)
@@ -574,14 +595,29 @@ def segment_ground_motion(
         rms = np.sqrt(np.mean(detr.real * detr.real + detr.imag * detr.imag, axis=0))
         if F >= 4 and inl.sum() >= 5:
             # E[rms^2] = 2 sigma^2 (F - 2) / F for pure noise (mean and trend removed)
-            est = float(np.median(rms[inl])) / math.sqrt(2.0 * (F - 2) / F)
-            sigma = max(est, sig_floor)
+            fac = math.sqrt(2.0 * (F - 2) / F)
+            sigma = max(float(np.median(rms[inl])) / fac, sig_floor)
+            # tracking noise grows towards the horizon (minified texture): a per-track noise
+            # from the median detrended rms of every valid track in its radial band (a moving
+            # object is a minority of an annulus)
+            sig_t = np.full(n, sigma)
+            vr = r_last[valid]
+            if len(vr) >= 40:
+                edges = np.quantile(vr, [0.25, 0.5, 0.75])
+                band = np.searchsorted(edges, r_last)
+                for b_i in range(4):
+                    m_b = valid & (band == b_i)
+                    if m_b.sum() >= 10:
+                        sig_t[band == b_i] = max(float(np.median(rms[m_b])) / fac, sig_floor)
+        else:
+            sig_t = np.full(n, sigma)
         # Rayleigh 99.9% quantile of the trend's norm
+        thr_t = 3.72 * kappa * sig_t
         thr = 3.72 * kappa * sigma
-        rms_thr = 4.0 * sigma * math.sqrt(2.0 * max(F - 2, 1) / F) + 1e-12
-        moving = (resid_motion > thr) | (rms > rms_thr) | ~valid
+        rms_thr_t = 4.0 * sig_t * math.sqrt(2.0 * max(F - 2, 1) / F) + 1e-12
         if F < 4:
-            rms_thr = math.inf
+            rms_thr_t = np.full(n, math.inf)
+        moving = (resid_motion > thr_t) | (rms > rms_thr_t) | ~valid
         new_inl = ~moving
         if new_inl.sum() < 2 or np.array_equal(new_inl, inl):
             inl = new_inl if new_inl.sum() >= 2 else inl
@@ -603,8 +639,8 @@ def segment_ground_motion(
         span,
         kappa,
         sigma,
-        thr,
-        rms_thr,
+        sig_t,
+        rms_thr_t,
         F,
         extent,
         motion_tolerance,
