@@ -47,7 +47,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="follower: override a PerceptionConfig field, e.g. reacquire=true (repeatable)",
+        help="follower: override a PerceptionConfig field, e.g. reacquire=true (repeatable; "
+        "the process already sets lk_levels=3)",
     )
     parser.add_argument("--verbose", "-v", action="store_true", help="log at INFO level")
     add_bus_arguments(parser)

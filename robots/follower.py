@@ -65,6 +65,13 @@ log = logging.getLogger("omniform.follower")
 DEFAULT_COAST = 0.5
 """Seconds the process serves frames without a fresh estimate from the track's prediction."""
 
+PROCESS_PERCEPTION = {"lk_levels": "3"}
+"""``PerceptionConfig`` overrides the follower process applies unless told otherwise (measured on
+``omniform run paper-line``): with 2 pyramid levels KLT follows at most ~22 px per frame, and
+follower2's opening turn at omega_max = 3 rad/s moves its leader's image by ~30 px per frame:
+it lost 87 % of its tracks in 4 frames and its leader for good at t = 1.2 s. With 3 levels it
+holds its leader for the whole run (1 ms more per frame)."""
+
 
 class FollowerError(ValueError):
     """The named robot is not a follower of the scenario."""
@@ -468,7 +475,8 @@ def serve(
     ``perception``: ``PerceptionConfig`` overrides as strings."""
     import zenoh
 
-    node = FollowerNode(scenario, name, configured_perception(perception or {}), coast=coast)
+    overrides = {**PROCESS_PERCEPTION, **(perception or {})}
+    node = FollowerNode(scenario, name, configured_perception(overrides), coast=coast)
     w = scenario.world
     # warm start: the camera the scenario describes (the first frame confirms or replaces it)
     node.prepare(CameraModel.for_image(w.xi, w.image_size[0], w.image_size[1], w.mount_height))
