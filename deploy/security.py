@@ -12,6 +12,8 @@ principal      allowed
 follower F     subscribe + receive ``robot/F/camera`` and ``sim/clock`` (the clock only says
                when the run is over); put ``robot/F/cmd_vel`` and ``robot/F/estimate``;
                liveliness token ``alive/F``. Nothing of any other robot, never the truth.
+               (It does learn that the world subscribes to ``robot/*/cmd_vel``: a publisher
+               that sees no matching subscription sends nothing.)
 leader L       subscribe + receive ``sim/clock``; put ``robot/L/cmd_vel``; token ``alive/L``.
 world          put every follower's ``camera``, ``sim/clock`` and ``sim/truth`` (the only one
                that may); subscribe + receive every robot's ``cmd_vel``, the robots'
@@ -148,6 +150,14 @@ def grants(scenario: Scenario, who: Principal, keys: Keys | None = None) -> tupl
             Grant("ingress", ("declare_subscriber",), inputs),
             Grant("egress", ("put",), inputs),
             Grant("ingress", ("put",), (k.cmd_vel(name), k.estimate(name))),
+            # the world's / observer's subscriptions to its outputs (the world subscribes with
+            # one wildcard): without them a client's publisher sees no match and sends nothing.
+            # Declarations only -- no data of another robot ever reaches it.
+            Grant(
+                "egress",
+                ("declare_subscriber",),
+                (k.cmd_vel(name), k.estimate(name), k.all_cmd_vel, k.all_estimates),
+            ),
             Grant("ingress", ("liveliness_token",), (k.alive(name),)),
         )
     if who.role == "leader":
@@ -158,6 +168,7 @@ def grants(scenario: Scenario, who: Principal, keys: Keys | None = None) -> tupl
             Grant("ingress", ("declare_subscriber",), (k.clock,)),
             Grant("egress", ("put",), (k.clock,)),
             Grant("ingress", ("put",), (k.cmd_vel(name),)),
+            Grant("egress", ("declare_subscriber",), (k.cmd_vel(name), k.all_cmd_vel)),
             Grant("ingress", ("liveliness_token",), (k.alive(name),)),
         )
     if who.role == "world":

@@ -24,6 +24,7 @@ from procs import ProcGroup, free_ports, omniform_cmd
 from omniform.bus import Keys
 from omniform.deploy import certs, security
 from omniform.deploy.scenario import Scenario, load_scenario, parse_scenario
+from omniform.robots.runtime import command_publisher, telemetry_publisher
 
 REPO = Path(__file__).resolve().parent.parent
 SCENARIO = REPO / "tests" / "data" / "short-two.toml"  # leader, left, right
@@ -71,8 +72,15 @@ def test_each_follower_gets_only_its_own_keys(followers: list[str]) -> None:
         keys = [ke for g in gs for ke in g.key_exprs]
         if p.role in ("leader", "follower"):
             # nothing of another robot, never the truth, never a wildcard
+            wild = {k.all_cmd_vel, k.all_estimates}
+            for g in gs:
+                for ke in g.key_exprs:
+                    # the only wildcards: learning of the world's subscription to all commands
+                    if "*" in ke:
+                        assert ke in wild and g.flow == "egress"
+                        assert g.messages == ("declare_subscriber",)
             for ke in keys:
-                assert "*" not in ke and ke != k.truth
+                assert ke != k.truth
                 for n, pre in others_prefix.items():
                     if n != p.robot:
                         assert not ke.startswith(pre) and ke != k.alive(n)
@@ -273,11 +281,20 @@ def test_follower_writes_only_its_own_command_estimate_and_token(secured: Secure
         forged = [k.cmd_vel("right"), k.cmd_vel("leader"), k.truth, k.clock, k.camera("right")]
         forged.append(k.estimate("right"))
 
+        # the robots' own publishers (a publisher that sees no matching subscription sends
+        # nothing, so the declarations must reach it): let the declarations settle first
+        time.sleep(SETTLE)
+        own_est = telemetry_publisher(left, k.estimate("left"))
+        own_cmd = command_publisher(left, k.cmd_vel("left"))
+        forged_pubs = [command_publisher(left, key) for key in forged]
+        time.sleep(SETTLE)
+
         def burst() -> None:
-            for key in forged:
+            for key, pub in zip(forged, forged_pubs, strict=True):
+                pub.put(b"forged")
                 left.put(key, b"forged")
-            left.put(k.estimate("left"), b"own")
-            left.put(k.cmd_vel("left"), b"own")
+            own_est.put(b"own")
+            own_cmd.put(b"own")
 
         assert world_sink.wait_tag("cmd", 10.0, burst), "own cmd_vel never arrived"
         assert obs_sink.wait_tag("estimate", 5.0, burst), "own estimate never arrived"
@@ -294,7 +311,7 @@ def test_follower_writes_only_its_own_command_estimate_and_token(secured: Secure
         assert obs == {("estimate", k.estimate("left"))}
         replies = list(world.liveliness().get(k.all_alive, timeout=2.0))
         assert {str(r.ok.key_expr) for r in replies if r.ok is not None} == {k.alive("left")}
-        for e in [*tokens, cmd_sub, alive_sub, *obs_subs]:
+        for e in [*tokens, cmd_sub, alive_sub, *obs_subs, own_est, own_cmd, *forged_pubs]:
             e.undeclare()
 
 
