@@ -1,10 +1,12 @@
 """``omniform run SCENARIO [--out DIR]``: the whole experiment, one OS process per part.
 
 1. a Zenoh router (``omniform router``) on a free loopback port;
-2. one process per robot (``omniform robot leader|follower NAME SCENARIO --connect ...``), every
-   one a client of the router, each in its own process group; the launcher waits (bounded) until
-   every robot's liveliness token is up, so tick 0 already has every robot listening;
-3. the world (``omniform world SCENARIO --connect ... --out DIR/trajectory.csv``).
+2. the world (``omniform world SCENARIO --connect ... --out DIR``), which waits (bounded) for
+   every robot's liveliness token and camera subscription before tick 0;
+3. one process per robot (``omniform robot leader|follower NAME SCENARIO --connect ...``).
+
+Every child is a client of the router, in its own process group; the launcher too waits
+(bounded) for every robot's token, and fails the run if a robot or the world exits first.
 
 While the run goes the launcher shows sim time against the duration and the live formation error
 of every follower, computed from the world's ``truth`` (the launcher may read the ground truth; the
@@ -315,10 +317,19 @@ class Progress:
             self.stream.flush()
 
 
-def world_argv(scenario_file: str, endpoint: str, out: Path) -> list[str]:
+def world_argv(scenario_file: str, endpoint: str, out: Path, startup_timeout: float) -> list[str]:
     """The world process' command line (it writes ``out/trajectory.csv`` and
-    ``out/world_stats.json``)."""
-    return omniform_argv("world", scenario_file, "--connect", endpoint, "--out", str(out))
+    ``out/world_stats.json``; it waits up to ``startup_timeout`` s for the robots)."""
+    return omniform_argv(
+        "world",
+        scenario_file,
+        "--connect",
+        endpoint,
+        "--out",
+        str(out),
+        "--startup-timeout",
+        f"{startup_timeout:g}",
+    )
 
 
 def robot_argv(
@@ -378,6 +389,10 @@ def launch(
         _wait_port(port, router, 30.0)
         session = zenoh.open(make_config(BusOptions(mode="client", connect=(endpoint,))))
         monitor.attach(session, keys)
+        # the world first: it waits (bounded) for every robot's token and camera subscription,
+        # and its session is long established when the robots arrive (a publisher declared
+        # milliseconds before tick 0 has been seen to lose that tick's frame)
+        world = sup.spawn("world", world_argv(source, endpoint, out, startup_timeout))
         for r in sc.robots:
             argv = robot_argv(r.role, r.name, source, endpoint, follower_args)
             robots.append(sup.spawn(r.name, argv))
@@ -388,16 +403,15 @@ def launch(
                 up = set(monitor.ever_alive)
             if names <= up:
                 break
-            dead = [c for c in robots if not c.running]
+            dead = [c for c in (*robots, world) if not c.running]
             if dead:
                 raise LaunchError(
-                    f"robot {dead[0].name} exited with {dead[0].poll()} before the run:\n"
+                    f"{dead[0].name} exited with {dead[0].poll()} before the run:\n"
                     + dead[0].log_tail()
                 )
             if time.monotonic() > deadline:
                 raise LaunchError(f"robots not up after {startup_timeout} s: {sorted(names - up)}")
             time.sleep(0.05)
-        world = sup.spawn("world", world_argv(source, endpoint, out))
         t_world = time.monotonic()
         while world.running:
             now = time.monotonic()

@@ -148,6 +148,7 @@ def test_killed_follower_stops_and_the_run_fails(workdir: Path) -> None:
                     pass
             assert run.returncode is None, run.output()
             time.sleep(0.1)
+        t_kill = float(read_trajectory(traj).t[-1])
         victims = [p for p in processes_mentioning(str(sc_path)) if _is_robot(p, "right")]
         assert len(victims) == 1, victims
         os.kill(victims[0], signal.SIGKILL)
@@ -159,7 +160,8 @@ def test_killed_follower_stops_and_the_run_fails(workdir: Path) -> None:
     assert tr.ticks[-1] == sc.world.steps  # the world carried on to the end
     i_right = tr.index("right")
     src = tr.sources[i_right][:-1]
-    dead = np.nonzero(src == "missed")[0]
+    # (a frame dropped by the transport costs one missed tick too: look after the kill only)
+    dead = np.nonzero((src == "missed") & (tr.t[:-1] >= t_kill))[0]
     assert dead.size > 0
     k_dead = int(dead[0])
     # from its first missed tick on, the dead robot never moves again
