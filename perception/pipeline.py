@@ -261,6 +261,9 @@ class FollowerPerception:
             w.xi, w.image_size[0], w.image_size[1], w.mount_height
         )
         leader = scenario.robot(robot.follows)
+        if config is None and w.encoding == "features" and w.pixel_noise > 0.0:
+            # the scenario states the features' pixel noise: a floor for the thresholds
+            config = PerceptionConfig(pixel_noise=max(PerceptionConfig.pixel_noise, w.pixel_noise))
         return cls(cam, w, robot, config, leader_start=leader.start)
 
     # ------------------------------------------------------------------------------------------

@@ -90,12 +90,15 @@ class GroundMotion:
 @dataclass(frozen=True)
 class Segmentation:
     """One label per track: 0 = background (the ground / the largest motion), 1..k-1 the moving
-    groups by decreasing size. ``n_motions = k`` counts the background."""
+    groups by decreasing size. ``n_motions = k`` counts the background. ``core`` (robust method
+    with a camera): the tracks that made a group by themselves, before the growth step added
+    ambiguous neighbours (the pipeline takes a group's reference point from its core)."""
 
     labels: IntArray
     n_motions: int
     method: str
     ground: GroundMotion | None = None
+    core: NDArray[np.bool_] | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -285,10 +288,11 @@ def _kabsch2d(
     """Weighted planar rigid fits ``dst_j ~ e_j src + b_j`` (``|e_j| = 1``), in complex form.
 
     ``src (n,)``, ``dst (F, n)``, ``w (n,)`` -> ``e (F,)``, ``b (F,)``."""
+    # elementwise products and sums (no BLAS: mixed complex/real matrix products are slow paths)
     ws = max(float(w.sum()), 1e-300)
-    cs = complex(np.dot(w, src)) / ws
-    cd = (dst @ w) / ws
-    cross = (dst - cd[:, None]) @ (w * np.conj(src - cs))
+    cs = complex(np.sum(w * src)) / ws
+    cd = np.sum(dst * w[None, :], axis=1) / ws
+    cross = np.sum((dst - cd[:, None]) * (w * np.conj(src - cs))[None, :], axis=1)
     mag = np.abs(cross)
     e = np.where(mag > 0.0, cross / np.where(mag > 0.0, mag, 1.0), 1.0 + 0.0j)
     return e, cd - e * cs
@@ -339,8 +343,9 @@ def _group_moving(
     motion_tolerance: Callable[[FloatArray], FloatArray] | float,
     link_fraction: float,
     min_group: int,
-) -> IntArray:
-    """Labels ``(n,)``: 0 background, 1.. objects by decreasing size.
+) -> tuple[IntArray, NDArray[np.bool_]]:
+    """Labels ``(n,)``: 0 background, 1.. objects by decreasing size; and the core mask (tracks
+    in an object before step 3).
 
     1. *Seeds*: tracks the ground model clearly does not explain (99.9% test) are linked by
        spatial proximity (``link_fraction`` of a robot's image size) and similar flow; each
@@ -399,7 +404,7 @@ def _group_moving(
             labels[mv[comp == c]] = nxt
             nxt += 1
     if not groups:
-        return labels
+        return labels, labels > 0
     Zc = ZT - ZT.mean(axis=0, keepdims=True)
 
     def median_flow(mem: IntArray) -> ComplexArray:
@@ -434,6 +439,7 @@ def _group_moving(
     for g, mem in enumerate(groups, start=1):
         labels[mem] = g
     nxt = len(groups) + 1
+    core = labels > 0
     # growth by likelihood ratio: object median flow vs the ground model
     rg = r - r.mean(axis=0, keepdims=True)
     ss_ground = np.sum(rg.real**2 + rg.imag**2, axis=0)
@@ -474,7 +480,7 @@ def _group_moving(
         if sizes[g] > 0:
             remap[g] = out
             out += 1
-    return remap[labels]
+    return remap[labels], core
 
 
 def segment_ground_motion(
@@ -589,7 +595,7 @@ def segment_ground_motion(
         back = (GT - b_f[:, None]) * np.conj(e_f)[:, None]  # (F, n)
         src = np.where(valid, back.mean(axis=0), G0)
         r = ZT - _project_ground(e_f[:, None] * src[None, :] + b_f[:, None], xi, h)  # (F, n)
-        slope = (tau @ r) / tt  # (n,) complex
+        slope = np.sum(tau[:, None] * r, axis=0) / tt  # (n,) complex (no mixed BLAS)
         resid_motion = np.abs(slope) * span
         detr = r - tau[:, None] * slope[None, :] - r.mean(axis=0, keepdims=True)
         rms = np.sqrt(np.mean(detr.real * detr.real + detr.imag * detr.imag, axis=0))
@@ -628,7 +634,7 @@ def segment_ground_motion(
     ground = GroundMotion(th, bb, resid_motion, rms, float(sigma), float(thr))
 
     # --- group the moving tracks into objects (see _group_moving)
-    labels = _group_moving(
+    labels, core = _group_moving(
         T,
         ZT,
         r,
@@ -648,7 +654,7 @@ def segment_ground_motion(
         min_group,
     )
     k = int(labels.max(initial=0)) + 1
-    return Segmentation(labels, k, "robust", ground)
+    return Segmentation(labels, k, "robust", ground, core)
 
 
 # ----------------------------------------------------------------------------------------------
