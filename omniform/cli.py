@@ -34,6 +34,11 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
         "omniform.deploy.launcher",
         "run a scenario end to end: router, world, one process per robot; report and plots",
     ),
+    (
+        "deploy",
+        "omniform.deploy.deploy_cli",
+        "per host of a hosts file: the commands, zenoh configs (TLS, ACL), certificates to run",
+    ),
 )
 
 

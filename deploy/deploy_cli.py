@@ -1,0 +1,517 @@
+"""``omniform deploy SCENARIO --hosts HOSTS.toml --out DIR``: one command per machine.
+
+From a scenario and a hosts file it writes, for every host, a folder ``DIR/hosts/<host>/`` to copy
+to that machine (to ``--remote-dir``, default: where it was written) holding
+
+* ``run.sh`` -- the one command to type on that host (``sh run.sh``): starts the host's
+  processes, forwards Ctrl-C / SIGTERM to them and waits;
+* ``commands.txt`` -- the exact ``omniform ...`` command of each process, one per line;
+* ``<process>.json5`` -- the process' Zenoh config (router: listeners, TLS, credentials
+  dictionary, access control generated from the scenario; clients: the router's endpoint, the
+  CA, its certificate and its own user name/password); ``scenario.toml``;
+* ``certs/`` -- the CA certificate and only this host's keys; the router host also gets
+  ``credentials.txt``;
+* ``systemd/omniform-<process>.service`` with ``--systemd`` (``Restart=on-failure``).
+
+``DIR/ca/`` keeps the CA key (do not copy it to any robot) and ``DIR/operator/observer.json5`` is
+a read-only (truth, telemetry) client config for a monitoring laptop. ``--security none`` makes
+plain-TCP configs (a lab network you trust), still with the short lease.
+
+Hosts file (TOML)::
+
+    [router]
+    address = "192.168.1.10"   # what the clients connect to (IP or DNS name of the router host)
+    port = 7447                # default 7447
+    bind = "0.0.0.0"           # the router's listen address (default 0.0.0.0)
+
+    [hosts.base]
+    runs = ["router", "world"] # "router", "world", or robot names of the scenario
+
+    [hosts.pi-1]
+    runs = ["follower1"]
+
+Every robot, the world and the router run on exactly one host.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import re
+import shlex
+import shutil
+import sys
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omniform.bus import DEFAULT_KEEP_ALIVE, DEFAULT_LEASE_MS
+from omniform.deploy import security
+from omniform.deploy.scenario import Scenario, ScenarioError, load_scenario
+
+__all__ = [
+    "DeployError",
+    "DeployPlan",
+    "HostPlan",
+    "HostsSpec",
+    "Process",
+    "configure",
+    "load_hosts",
+    "plan",
+    "run_cli",
+    "write_plan",
+]
+
+DEFAULT_PORT = 7447
+_HOST_RX = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+SPECIAL = ("router", "world")
+
+
+class DeployError(ValueError):
+    """A hosts file or deploy option that cannot describe a deployment (file, field, reason)."""
+
+    def __init__(self, source: str, field_name: str, reason: str) -> None:
+        super().__init__(f"{source}: {field_name}: {reason}")
+        self.source = source
+        self.field_name = field_name
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class HostsSpec:
+    """A parsed hosts file: the router endpoint and which host runs what."""
+
+    address: str
+    port: int
+    bind: str
+    hosts: dict[str, tuple[str, ...]]
+    source: str = "<memory>"
+
+    def host_of(self, process: str) -> str:
+        for h, runs in self.hosts.items():
+            if process in runs:
+                return h
+        raise KeyError(process)
+
+
+def _address_ok(a: str) -> bool:
+    try:
+        ipaddress.ip_address(a)
+        return True
+    except ValueError:
+        return bool(re.match(r"^[A-Za-z0-9]([A-Za-z0-9.-]{0,251}[A-Za-z0-9])?$", a))
+
+
+def parse_hosts(data: Mapping[str, Any], scenario: Scenario, source: str = "<memory>") -> HostsSpec:
+    """Validate a hosts document against the scenario (every process placed exactly once)."""
+    unknown = sorted(set(data) - {"router", "hosts"})
+    if unknown:
+        raise DeployError(source, unknown[0], "unknown top-level key (expected router, hosts)")
+    rt = data.get("router")
+    if not isinstance(rt, Mapping):
+        raise DeployError(source, "router", "missing table [router] with address = ...")
+    bad = sorted(set(rt) - {"address", "port", "bind"})
+    if bad:
+        raise DeployError(source, f"router.{bad[0]}", "unknown key")
+    address = rt.get("address")
+    if not isinstance(address, str) or not _address_ok(address):
+        raise DeployError(source, "router.address", "must be an IP address or DNS name")
+    port = rt.get("port", DEFAULT_PORT)
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise DeployError(source, "router.port", "must be an integer in [1, 65535]")
+    bind = rt.get("bind", "0.0.0.0")
+    if not isinstance(bind, str) or not _address_ok(bind):
+        raise DeployError(source, "router.bind", "must be an IP address or DNS name")
+    ht = data.get("hosts")
+    if not isinstance(ht, Mapping) or not ht:
+        raise DeployError(source, "hosts", "needs at least one [hosts.<name>] table")
+    known = (*SPECIAL, *scenario.names)
+    hosts: dict[str, tuple[str, ...]] = {}
+    placed: dict[str, str] = {}
+    for name, table in ht.items():
+        where = f"hosts.{name}"
+        if not _HOST_RX.match(str(name)):
+            raise DeployError(source, where, "host names are [A-Za-z0-9_.-], 1-64 characters")
+        if not isinstance(table, Mapping) or set(table) - {"runs"}:
+            raise DeployError(source, where, "must be a table with only runs = [...]")
+        runs = table.get("runs")
+        if not isinstance(runs, list) or not runs or not all(isinstance(r, str) for r in runs):
+            raise DeployError(source, f"{where}.runs", "must be a non-empty list of names")
+        for r in runs:
+            if r not in known:
+                raise DeployError(
+                    source,
+                    f"{where}.runs",
+                    f"{r!r} is not router, world or a robot of the scenario",
+                )
+            if r in placed:
+                raise DeployError(source, f"{where}.runs", f"{r!r} already runs on {placed[r]}")
+            placed[r] = str(name)
+        hosts[str(name)] = tuple(runs)
+    missing = [p for p in known if p not in placed]
+    if missing:
+        raise DeployError(source, "hosts", f"nobody runs {', '.join(missing)}")
+    return HostsSpec(address=address, port=int(port), bind=bind, hosts=hosts, source=source)
+
+
+def load_hosts(path: str | Path, scenario: Scenario) -> HostsSpec:
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise DeployError(str(p), "-", f"cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise DeployError(str(p), "-", f"invalid TOML: {exc}") from None
+    return parse_hosts(data, scenario, str(p))
+
+
+# ----------------------------------------------------------------------------------------------
+# the plan
+
+
+@dataclass(frozen=True)
+class Process:
+    """One process to start: its name, argv (without the ``omniform`` executable) and config."""
+
+    name: str
+    argv: tuple[str, ...]
+    config_name: str
+    config: dict[str, Any]
+
+
+@dataclass
+class HostPlan:
+    name: str
+    processes: list[Process] = field(default_factory=list)
+    users: list[str] = field(default_factory=list)  # whose keys this host holds
+
+
+@dataclass
+class DeployPlan:
+    scenario: Scenario
+    hosts_spec: HostsSpec
+    secure: bool
+    remote_dir: str  # folder of each host, as seen on that host ({host} is replaced)
+    executable: str
+    hosts: dict[str, HostPlan]
+    passwords: dict[str, str]
+    endpoint: str
+    listen: str
+
+    def host_dir(self, host: str) -> str:
+        return self.remote_dir.replace("{host}", host)
+
+
+def _endpoint(proto: str, address: str, port: int) -> str:
+    host = f"[{address}]" if ":" in address else address
+    return f"{proto}/{host}:{port}"
+
+
+def _insecure_client(connect: str, lease_ms: int, keep_alive: int) -> dict[str, Any]:
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [connect]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": lease_ms, "keep_alive": keep_alive}}},
+    }
+
+
+def plan(
+    scenario: Scenario,
+    hosts_spec: HostsSpec,
+    *,
+    secure: bool = True,
+    remote_dir: str,
+    executable: str = "omniform",
+    passwords: Mapping[str, str] | None = None,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    keep_alive: int = DEFAULT_KEEP_ALIVE,
+    startup_timeout: float = 120.0,
+) -> DeployPlan:
+    """Every host's processes, their command lines and their Zenoh configs (nothing written).
+
+    ``remote_dir`` is the folder of a host's files on that host; ``{host}`` in it is replaced
+    by the host name (e.g. ``/etc/omniform`` or ``/home/robot/omniform-{host}``)."""
+    proto = "tls" if secure else "tcp"
+    connect = _endpoint(proto, hosts_spec.address, hosts_spec.port)
+    listen = _endpoint(proto, hosts_spec.bind, hosts_spec.port)
+    people = security.principals(scenario, observer=True)
+    pw = (
+        dict(passwords)
+        if passwords is not None
+        else security.make_passwords(p.user for p in people)
+    )
+    missing = [p.user for p in people if p.user not in pw]
+    if secure and missing:
+        raise DeployError("<passwords>", missing[0], "no password for this user")
+    out = DeployPlan(
+        scenario=scenario,
+        hosts_spec=hosts_spec,
+        secure=secure,
+        remote_dir=remote_dir,
+        executable=executable,
+        hosts={h: HostPlan(h) for h in hosts_spec.hosts},
+        passwords=pw,
+        endpoint=connect,
+        listen=listen,
+    )
+    for host, runs in hosts_spec.hosts.items():
+        hp = out.hosts[host]
+        base = out.host_dir(host)
+        sc_file = f"{base}/scenario.toml"
+        certs = f"{base}/certs"
+
+        def client(user: str, certs: str = certs) -> dict[str, Any]:
+            if not secure:
+                return _insecure_client(connect, lease_ms, keep_alive)
+            tls = security.TlsFiles(f"{certs}/ca.pem", f"{certs}/{user}.pem", f"{certs}/{user}.key")
+            return security.client_config(
+                [connect], tls, user, pw[user], lease_ms=lease_ms, keep_alive=keep_alive
+            )
+
+        for proc in runs:
+            cfg = f"{base}/{proc}.json5"
+            if proc == "router":
+                if secure:
+                    tls = security.TlsFiles(
+                        f"{certs}/ca.pem", f"{certs}/router.pem", f"{certs}/router.key"
+                    )
+                    conf = security.router_config(
+                        scenario,
+                        [listen],
+                        tls,
+                        f"{base}/credentials.txt",
+                        who=people,
+                        lease_ms=lease_ms,
+                        keep_alive=keep_alive,
+                    )
+                    hp.users.append("router")
+                else:
+                    conf = {
+                        "mode": "router",
+                        "listen": {"endpoints": [listen]},
+                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                        "transport": {
+                            "link": {"tx": {"lease": lease_ms, "keep_alive": keep_alive}}
+                        },
+                    }
+                argv: tuple[str, ...] = ("router", "--config", cfg)
+            elif proc == "world":
+                conf = client("world")
+                hp.users.append("world")
+                argv = (
+                    "world",
+                    sc_file,
+                    "--config",
+                    cfg,
+                    "--out",
+                    f"{base}/out",
+                    "--startup-timeout",
+                    f"{startup_timeout:g}",
+                )
+            else:
+                role = scenario.robot(proc).role
+                conf = client(proc)
+                hp.users.append(proc)
+                argv = ("robot", role, proc, sc_file, "--config", cfg)
+            hp.processes.append(Process(proc, argv, f"{proc}.json5", conf))
+    return out
+
+
+def command_argv(p: DeployPlan, proc: Process) -> list[str]:
+    """The process' full argv (``executable`` may be several words, e.g. ``python -m omniform``)."""
+    return [*shlex.split(p.executable), *proc.argv]
+
+
+def command_line(p: DeployPlan, proc: Process) -> str:
+    return shlex.join(command_argv(p, proc))
+
+
+def _run_sh(p: DeployPlan, hp: HostPlan) -> str:
+    lines = [
+        "#!/bin/sh",
+        f"# omniform deployment of {Path(p.scenario.source).name}: host {hp.name}",
+        f"# processes: {', '.join(x.name for x in hp.processes)}",
+        "# Starts them, forwards Ctrl-C/SIGTERM to them, waits for all to exit.",
+        "set -u",
+        'pids=""',
+        'stop() { for p in $pids; do kill -TERM "$p" 2>/dev/null; done; }',
+        "trap stop INT TERM",
+    ]
+    for i, proc in enumerate(hp.processes):
+        lines.append(f"{command_line(p, proc)} &")
+        lines.append('pids="$pids $!"')
+        if proc.name == "router" and i + 1 < len(hp.processes):
+            lines.append("sleep 2  # let the router listen before its local clients connect")
+    lines += ["status=0", 'for p in $pids; do wait "$p" || status=$?; done', 'exit "$status"']
+    return "\n".join(lines) + "\n"
+
+
+def _unit(p: DeployPlan, proc: Process, host: str) -> str:
+    after = "network-online.target"
+    if proc.name != "router" and "router" in p.hosts_spec.hosts[host]:
+        after += " omniform-router.service"
+    return "\n".join(
+        [
+            "[Unit]",
+            f"Description=omniform {proc.name} ({Path(p.scenario.source).name})",
+            f"After={after}",
+            "Wants=network-online.target",
+            "",
+            "[Service]",
+            f"ExecStart={command_line(p, proc)}",
+            f"WorkingDirectory={p.host_dir(host)}",
+            "Restart=on-failure",
+            "RestartSec=2",
+            "StartLimitIntervalSec=60",
+            "StartLimitBurst=5",
+            "KillSignal=SIGINT",
+            "TimeoutStopSec=15",
+            "",
+            "[Install]",
+            "WantedBy=multi-user.target",
+            "",
+        ]
+    )
+
+
+def write_plan(
+    p: DeployPlan, out: str | Path, systemd: bool = False, days: int = 825
+) -> dict[str, Path]:
+    """Write every host's folder under ``out/hosts/``; certificates are made here (secure)."""
+    from omniform.deploy import certs as certmod
+
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    sc_src = Path(p.scenario.source)
+    made: certmod.DeploymentCerts | None = None
+    if p.secure:
+        router_names = [p.hosts_spec.address]
+        if p.hosts_spec.bind not in ("0.0.0.0", "::", p.hosts_spec.address):
+            router_names.append(p.hosts_spec.bind)
+        users = [x.user for x in security.principals(p.scenario, observer=True)]
+        made = certmod.make_deployment_certs(root / "ca", router_names, users, days=days)
+        security.write_credentials(root / "ca" / "credentials.txt", p.passwords)
+    dirs: dict[str, Path] = {}
+    header = f"omniform deploy: {sc_src.name}"
+    for host, hp in p.hosts.items():
+        d = root / "hosts" / host
+        d.mkdir(parents=True, exist_ok=True)
+        dirs[host] = d
+        shutil.copyfile(sc_src, d / "scenario.toml")
+        for proc in hp.processes:
+            text = security.dump_json5(proc.config, f"{header}: {proc.name} on {host}")
+            f = d / proc.config_name
+            f.write_text(text, encoding="utf-8")
+            if p.secure:
+                f.chmod(0o600)  # holds a password
+        (d / "commands.txt").write_text(
+            "\n".join(command_line(p, x) for x in hp.processes) + "\n", encoding="utf-8"
+        )
+        run = d / "run.sh"
+        run.write_text(_run_sh(p, hp), encoding="utf-8")
+        run.chmod(0o755)
+        if made is not None:
+            cd = d / "certs"
+            cd.mkdir(exist_ok=True)
+            shutil.copyfile(made.ca.cert, cd / "ca.pem")
+            for user in hp.users:
+                pair = made.server if user == "router" else made.clients[user]
+                shutil.copyfile(pair.cert, cd / f"{user}.pem")
+                shutil.copyfile(pair.key, cd / f"{user}.key")
+                os.chmod(cd / f"{user}.key", 0o600)
+            if "router" in hp.users:
+                security.write_credentials(d / "credentials.txt", p.passwords)
+        if systemd:
+            sd = d / "systemd"
+            sd.mkdir(exist_ok=True)
+            for proc in hp.processes:
+                (sd / f"omniform-{proc.name}.service").write_text(
+                    _unit(p, proc, host), encoding="utf-8"
+                )
+    # a read-only client for an operator's laptop
+    od = root / "operator"
+    od.mkdir(exist_ok=True)
+    if made is not None:
+        oc = od / "certs"
+        oc.mkdir(exist_ok=True)
+        shutil.copyfile(made.ca.cert, oc / "ca.pem")
+        shutil.copyfile(made.clients["observer"].cert, oc / "observer.pem")
+        shutil.copyfile(made.clients["observer"].key, oc / "observer.key")
+        tls = security.TlsFiles(
+            str((oc / "ca.pem").resolve()),
+            str((oc / "observer.pem").resolve()),
+            str((oc / "observer.key").resolve()),
+        )
+        obs = security.client_config([p.endpoint], tls, "observer", p.passwords["observer"])
+    else:
+        obs = _insecure_client(p.endpoint, DEFAULT_LEASE_MS, DEFAULT_KEEP_ALIVE)
+    (od / "observer.json5").write_text(security.dump_json5(obs, header + ": observer"), "utf-8")
+    summary = [f"# {header} -> {len(p.hosts)} hosts, router {p.endpoint}"]
+    for host, hp in p.hosts.items():
+        summary.append(f"\n## {host}: copy {dirs[host]} to {p.host_dir(host)}, then: sh run.sh")
+        summary += [f"  {command_line(p, x)}" for x in hp.processes]
+    (root / "README.txt").write_text("\n".join(summary) + "\n", encoding="utf-8")
+    return dirs
+
+
+# ----------------------------------------------------------------------------------------------
+# command line
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario file or shipped scenario name")
+    parser.add_argument("--hosts", type=Path, required=True, help="hosts file (TOML)")
+    parser.add_argument("--out", "-o", type=Path, required=True, help="output directory")
+    parser.add_argument(
+        "--security",
+        choices=("tls", "none"),
+        default="tls",
+        help="tls: TLS + mTLS + user/password + access control (default); none: plain TCP",
+    )
+    parser.add_argument(
+        "--remote-dir",
+        default=None,
+        help="where each host's folder will live on that host ({host} = host name; "
+        "default: the folder written under --out)",
+    )
+    parser.add_argument(
+        "--executable",
+        default="omniform",
+        help="the omniform command on the hosts (default omniform; e.g. /opt/venv/bin/omniform)",
+    )
+    parser.add_argument("--systemd", action="store_true", help="also write systemd units")
+    parser.add_argument(
+        "--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="zenoh link lease (ms)"
+    )
+    parser.add_argument(
+        "--startup-timeout", type=float, default=120.0, help="world waits this long for robots"
+    )
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    try:
+        sc = load_scenario(args.scenario)
+        hs = load_hosts(args.hosts, sc)
+        remote = args.remote_dir or str((args.out / "hosts").resolve() / "{host}")
+        p = plan(
+            sc,
+            hs,
+            secure=args.security == "tls",
+            remote_dir=remote,
+            executable=args.executable,
+            lease_ms=args.lease_ms,
+            startup_timeout=args.startup_timeout,
+        )
+        write_plan(p, args.out, systemd=args.systemd)
+    except (ScenarioError, DeployError, security.SecurityError) as exc:
+        print(f"omniform deploy: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:  # CertError: openssl missing or failing
+        print(f"omniform deploy: {exc}", file=sys.stderr)
+        return 1
+    print((args.out / "README.txt").read_text(encoding="utf-8"), end="")
+    return 0

@@ -1,0 +1,254 @@
+"""``omniform deploy``: per-host commands that parse with the CLI's own parser, Zenoh configs that
+load, keys only where they belong, clear errors for bad hosts files, the shipped configs; and
+(slow) the generated secured commands run a short formation over TLS + ACL on loopback."""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+from typing import Any
+
+import pytest
+from procs import ProcGroup, free_ports
+
+from omniform.cli import build_parser, main
+from omniform.deploy import deploy_cli, security
+from omniform.deploy.scenario import load_scenario
+from omniform.world_sim.trajectory import read_trajectory
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIGS = REPO / "deploy" / "configs"
+
+HOSTS = """
+[router]
+address = "{address}"
+port = {port}
+
+[hosts.base]
+runs = ["router", "world"]
+
+[hosts.pi-1]
+runs = ["follower1"]
+
+[hosts.pi-2]
+runs = ["follower2", "leader"]
+"""
+
+
+def _hosts(tmp: Path, text: str) -> Path:
+    p = tmp / "hosts.toml"
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+@pytest.fixture(scope="module")
+def deployed(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tmp = tmp_path_factory.mktemp("deploy")
+    hosts = _hosts(tmp, HOSTS.format(address="10.0.0.1", port=7447))
+    out = tmp / "out"
+    rc = main(["deploy", "paper-line", "--hosts", str(hosts), "--out", str(out), "--systemd"])
+    assert rc == 0
+    return out
+
+
+def test_every_command_parses_with_the_cli_parser(deployed: Path) -> None:
+    parser = build_parser()
+    seen: dict[str, Any] = {}
+    for host in ("base", "pi-1", "pi-2"):
+        lines = (deployed / "hosts" / host / "commands.txt").read_text().splitlines()
+        run_sh = (deployed / "hosts" / host / "run.sh").read_text()
+        for line in lines:
+            argv = shlex.split(line)
+            assert argv[0] == "omniform"
+            args = parser.parse_args(argv[1:])
+            assert line in run_sh
+            cfg = Path(args.config)
+            assert cfg.is_file() and cfg.parent == deployed / "hosts" / host
+            key = args.name if args.command == "robot" else args.command
+            assert key not in seen, f"{key} started twice"
+            seen[key] = (host, args)
+    assert set(seen) == {"router", "world", "leader", "follower1", "follower2"}
+    assert seen["world"][0] == "base" and seen["router"][0] == "base"
+    assert seen["follower1"][1].role == "follower" and seen["leader"][1].role == "leader"
+    assert Path(seen["world"][1].scenario).is_file()
+    units = sorted(p.name for p in (deployed / "hosts" / "pi-2" / "systemd").iterdir())
+    assert units == ["omniform-follower2.service", "omniform-leader.service"]
+
+
+def test_configs_load_and_keys_stay_on_their_host(deployed: Path) -> None:
+    import zenoh
+
+    sc = load_scenario("paper-line")
+    for host, users in (
+        ("base", {"router", "world"}),
+        ("pi-1", {"follower1"}),
+        ("pi-2", {"follower2", "leader"}),
+    ):
+        d = deployed / "hosts" / host
+        for f in d.glob("*.json5"):
+            zenoh.Config.from_file(str(f))
+            assert f.stat().st_mode & 0o077 == 0  # holds a password
+        keys = {p.stem for p in (d / "certs").glob("*.key")}
+        assert keys == users
+        assert (d / "credentials.txt").exists() == (host == "base")
+        assert not (d / "certs" / "ca.key").exists()
+    router = json.loads(
+        "\n".join(
+            line
+            for line in (deployed / "hosts" / "base" / "router.json5").read_text().splitlines()
+            if not line.startswith("//")
+        )
+    )
+    assert router["access_control"] == security.access_control(sc)
+    assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    creds = security.read_credentials(deployed / "hosts" / "base" / "credentials.txt")
+    f1 = json.loads(
+        "\n".join(
+            line
+            for line in (deployed / "hosts" / "pi-1" / "follower1.json5").read_text().splitlines()
+            if not line.startswith("//")
+        )
+    )
+    assert f1["connect"]["endpoints"] == ["tls/10.0.0.1:7447"]
+    assert f1["transport"]["auth"]["usrpwd"] == {
+        "user": "follower1",
+        "password": creds["follower1"],
+    }
+    assert len(set(creds.values())) == len(creds)
+
+
+def test_insecure_plan_uses_plain_tcp(tmp_path: Path) -> None:
+    sc = load_scenario("paper-line")
+    hs = deploy_cli.load_hosts(_hosts(tmp_path, HOSTS.format(address="10.0.0.1", port=9000)), sc)
+    p = deploy_cli.plan(sc, hs, secure=False, remote_dir="/opt/omniform/{host}")
+    procs = {x.name: x for hp in p.hosts.values() for x in hp.processes}
+    assert procs["router"].config["listen"]["endpoints"] == ["tcp/0.0.0.0:9000"]
+    assert procs["follower1"].config["connect"]["endpoints"] == ["tcp/10.0.0.1:9000"]
+    assert "--config" in procs["follower1"].argv
+    assert "/opt/omniform/pi-1/follower1.json5" in procs["follower1"].argv
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        (HOSTS.replace('runs = ["follower1"]', "runs = []"), "hosts.pi-1.runs"),
+        (HOSTS.replace('"follower2", "leader"', '"follower2"'), "hosts"),
+        (HOSTS.replace('"follower2", "leader"', '"follower2", "leader", "world"'), "hosts.pi-2"),
+        (HOSTS.replace('["follower1"]', '["follower9"]'), "hosts.pi-1.runs"),
+        (HOSTS.replace("port = {port}", "port = 70000"), "router.port"),
+        (HOSTS.replace('address = "{address}"', 'address = "a b"'), "router.address"),
+    ],
+)
+def test_bad_hosts_files_name_the_field(tmp_path: Path, text: str, field: str) -> None:
+    sc = load_scenario("paper-line")
+    path = _hosts(tmp_path, text.replace("{address}", "10.0.0.1").replace("{port}", "7447"))
+    with pytest.raises(deploy_cli.DeployError) as exc:
+        deploy_cli.load_hosts(path, sc)
+    assert exc.value.field_name.startswith(field)
+    assert str(path) in str(exc.value)
+    out = tmp_path / "out"
+    assert main(["deploy", "paper-line", "--hosts", str(path), "--out", str(out)]) == 2
+    assert not (out / "hosts").exists()  # nothing written
+
+
+def test_shipped_configs_load() -> None:
+    import zenoh
+
+    files = sorted(CONFIGS.glob("*.json5"))
+    names = {f.stem for f in files}
+    assert {"local-router", "local-client", "multi-machine-router", "secured-router"} <= names
+    for f in files:
+        conf = zenoh.Config.from_file(str(f))
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(conf.get_json("transport/link/tx/lease")) <= 2000
+    secured = zenoh.Config.from_file(str(CONFIGS / "secured-router.json5"))
+    acl = json.loads(secured.get_json("access_control"))
+    # the shipped example is exactly what the generator makes for paper-line
+    want = security.access_control(load_scenario("paper-line"))
+    assert acl["default_permission"] == "deny"
+    assert [r["id"] for r in acl["rules"]] == [r["id"] for r in want["rules"]]
+    assert [r["key_exprs"] for r in acl["rules"]] == [r["key_exprs"] for r in want["rules"]]
+
+
+# ----------------------------------------------------------------------------------------------
+# the generated commands, run (each "host" is a folder; all on loopback)
+
+
+def features_scenario(tmp: Path, duration: float = 6.0) -> Path:
+    """tests/data/short-two.toml with the cheap ``features`` encoding and a short duration."""
+    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
+    text = text.replace('encoding = "mono8"', 'encoding = "features"')
+    text = text.replace("duration = 16.0", f"duration = {duration}")
+    p = tmp / "two-features.toml"
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+@pytest.mark.slow
+def test_deployed_secured_commands_run_a_formation(tmp_path: Path) -> None:
+    import sys
+
+    scenario = features_scenario(tmp_path)
+    (port,) = free_ports(1)
+    hosts = _hosts(
+        tmp_path,
+        f"""
+[router]
+address = "127.0.0.1"
+port = {port}
+bind = "127.0.0.1"
+[hosts.base]
+runs = ["router", "world", "leader"]
+[hosts.r1]
+runs = ["left"]
+[hosts.r2]
+runs = ["right"]
+""",
+    )
+    out = tmp_path / "out"
+    exe = f"{sys.executable} -m omniform"
+    rc = main(
+        ["deploy", str(scenario), "--hosts", str(hosts), "--out", str(out), "--executable", exe]
+    )
+    assert rc == 0
+    argvs = {}
+    for host in ("base", "r1", "r2"):
+        for line in (out / "hosts" / host / "commands.txt").read_text().splitlines():
+            argv = shlex.split(line)
+            argvs[argv[3] if argv[3] != "robot" else argv[5]] = argv
+    with ProcGroup() as g:
+        router = g.spawn(argvs["router"], name="router")
+        router.wait_for_line("listening on", timeout=30)
+        robots = [g.spawn(argvs[n], name=n) for n in ("leader", "left", "right")]
+        world = g.spawn(argvs["world"], name="world")
+        assert world.wait(120) == 0, world.output()
+        for r in robots:
+            assert r.wait(30) == 0, r.output()
+    stats = json.loads((out / "hosts" / "base" / "out" / "world_stats.json").read_text())
+    assert stats["exit_reason"] == "done" and stats["missing_at_start"] == []
+    for name in ("leader", "left", "right"):
+        c = stats["robots"][name]
+        assert c["missed"] == 0 and c["malformed"] == 0, (name, c)
+        assert c["ok"] == stats["ticks"]
+    assert stats["collisions"] == []
+    assert_formation(out / "hosts" / "base" / "out" / "trajectory.csv", scenario)
+
+
+def assert_formation(trajectory: Path, scenario: Path, last_s: float = 2.0) -> None:
+    """Over the last ``last_s`` seconds every follower holds its place: bearing within 3 deg,
+    distance within 6% (it started about 11% off, so the loop closed through the network)."""
+    import math
+
+    import numpy as np
+
+    from omniform.deploy.metrics import formation_errors
+
+    sc = load_scenario(scenario)
+    traj = read_trajectory(trajectory)
+    tail = traj.t >= traj.t[-1] - last_s
+    for f in sc.followers:
+        e_b, e_d, D = formation_errors(traj, sc, f.name)
+        assert abs(e_d[0]) / D > 0.08, "the test scenario must start off the formation"
+        assert np.max(np.abs(e_b[tail])) < math.radians(3.0), f.name
+        assert np.max(np.abs(e_d[tail])) / D < 0.06, f.name
