@@ -25,6 +25,7 @@ other robots cross the view. Metrics over the frames after the window is full:
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import sys
@@ -142,6 +143,48 @@ def run_one(
     )
 
 
+def timing(repeats: int = 5, frames: int = 60) -> dict[str, tuple[float, float, float]]:
+    """Per-stage median and p90 (ms) of ``process_image`` on pre-rendered 512x512 frames
+    (xi = 1, three moving robots, ~300 KLT tracks), the rendering excluded; also the smallest
+    of the repeats' medians (the least disturbed by other jobs on the machine)."""
+    from omniform.deploy.scenario import RobotSpec, WorldSpec
+    from omniform.perception import camera as cm
+    from omniform.perception.pipeline import FollowerPerception
+    from omniform.robots.unicycle import step
+    from omniform.world_sim.render import Renderer
+
+    world = WorldSpec(xi=1.0)
+    cam = cm.CameraModel.for_image(1.0, 512, 512, world.mount_height)
+    poses, u = _poses(3)
+    viewer = len(poses) - 1
+    rnd = Renderer(cam, world.robot_radius, world.robot_height, seed=3)
+    imgs = []
+    for _ in range(frames):
+        imgs.append(rnd.render(poses, viewer)[0])
+        poses = np.array([step(poses[i], u[i], DT) for i in range(len(poses))])
+    robot = RobotSpec(name="f", role="follower", start=tuple(_poses(3)[0][viewer]), follows="l")
+    stages: dict[str, list[float]] = {}
+    best: dict[str, float] = {}
+    n_tracks: list[int] = []
+    for _ in range(repeats):
+        per: dict[str, list[float]] = {}
+        perc = FollowerPerception(cam, world, robot, leader_start=tuple(_poses(3)[0][0]))
+        for k, img in enumerate(imgs):
+            est = perc.process_image(img, k * DT)
+            if k > 11:
+                n_tracks.append(est.n_tracks)
+                for name, val in est.timings.items():
+                    stages.setdefault(name, []).append(val * 1e3)
+                    per.setdefault(name, []).append(val * 1e3)
+        for name, vals in per.items():
+            best[name] = min(best.get(name, math.inf), float(np.median(vals)))
+    out = {
+        k: (float(np.median(v)), float(np.percentile(v, 90)), best[k]) for k, v in stages.items()
+    }
+    out["n_tracks"] = (float(np.median(n_tracks)), float(np.max(n_tracks)), 0.0)
+    return out
+
+
 def _fmt(r: Result) -> str:
     return (
         f"{100 * r.miscls:6.2f} {r.cen_px:6.2f} {r.ref_px:6.2f} {100 * r.d_rel:5.0f}%"
@@ -215,6 +258,17 @@ def main(argv: list[str] | None = None) -> int:
                     med([r.ms for r in rs]),
                 )
                 print(f"{source:9} {method:7} {noise:5.1f} | {_fmt(agg)}")
+    tm = timing(repeats=2 if args.quick else 5)
+    print("\nper-frame perception on pre-rendered 512x512 frames (xi = 1, 3 robots), one thread:")
+    for name, (med_ms, p90_ms, best_ms) in tm.items():
+        if name == "n_tracks":
+            print(f"  tracks in the window: median {med_ms:.0f}, max {p90_ms:.0f}")
+        else:
+            print(
+                f"  {name:8} median {med_ms:6.2f} ms   p90 {p90_ms:6.2f} ms"
+                f"   best repeat median {best_ms:6.2f} ms"
+            )
+    print(f"  load average (1 min) at the end: {os.getloadavg()[0]:.2f}")
     return 0
 
 

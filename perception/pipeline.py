@@ -356,6 +356,7 @@ class FollowerPerception:
         # --- segmentation
         ts = time.perf_counter()
         labels = np.zeros(n, dtype=np.int64)
+        core = np.ones(n, dtype=bool)
         n_motions = 1 if n else 0
         if F >= 2 and n >= 3:
             try:
@@ -372,6 +373,8 @@ class FollowerPerception:
                         min_group=cfg.min_group_tracks,
                     )
                 labels, n_motions = seg.labels, seg.n_motions
+                if seg.core is not None and density == "surface":
+                    core = seg.core
             except SegmentationError:
                 labels = np.zeros(n, dtype=np.int64)
         timings["segment"] = time.perf_counter() - ts
@@ -421,7 +424,12 @@ class FollowerPerception:
             cnt = int(m.sum())
             if cnt == 0:
                 continue
-            Pg = win.positions[m]  # (cnt, F, 2)
+            # features frames: the reference point comes from the group's core (tracks that
+            # made the group by themselves), not from ambiguous ground neighbours the growth step
+            # added; on rendered frames the grown tracks are mostly the robot's silhouette
+            # corners, which the midrange needs
+            mc = m & core
+            Pg = win.positions[mc] if int(mc.sum()) >= 3 else win.positions[m]  # (cnt', F, 2)
             c = Pg[:, -1, :].mean(axis=0)
             if cfg.reference == "midrange":
                 refs = body.reference_midrange(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))
@@ -439,7 +447,8 @@ class FollowerPerception:
                 mf = np.zeros(2)
             Hl = interaction_matrix(refs.mean(axis=0), cam.xi, -self.ref_depth)
             d = v_ref - Hl @ u_mean
-            groups.append(GroupInfo(g, cnt, c, to_polar(c), ref, mf, d))
+            c_all = win.positions[m, -1, :].mean(axis=0)
+            groups.append(GroupInfo(g, cnt, c_all, to_polar(c_all), ref, mf, d))
             # measurement noise: the reference point of one frame has about the pixel noise
             # (two extreme tracks) plus a model allowance; its L-frame slope is the velocity
             # (two extreme tracks) plus the expected inset of the extremes of cnt tracks spread
