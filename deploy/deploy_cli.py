@@ -213,7 +213,7 @@ def _endpoint(proto: str, address: str, port: int) -> str:
 def _insecure_client(connect: str, lease_ms: int, keep_alive: int) -> dict[str, Any]:
     return {
         "mode": "client",
-        "connect": {"endpoints": [connect]},
+        "connect": {"endpoints": [connect], "retry": dict(security.RECONNECT)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"link": {"tx": {"lease": lease_ms, "keep_alive": keep_alive}}},
     }

@@ -47,6 +47,7 @@ from omniform.deploy.scenario import Scenario
 __all__ = [
     "FLOWS",
     "MESSAGES",
+    "RECONNECT",
     "ROLES",
     "Grant",
     "Principal",
@@ -76,6 +77,9 @@ MESSAGES = (
     "declare_liveliness_subscriber",
     "liveliness_query",
 )
+# a client that lost its router retries after 0.25 s, then 0.5 s, then every 1 s (Zenoh's
+# default backoff starts at 1 s and grows to 4 s)
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2.0}
 _USER_RX = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
@@ -367,7 +371,7 @@ def client_config(
         tls_conf.update(enable_mtls=True, connect_certificate=tls.cert, connect_private_key=tls.key)
     conf: dict[str, Any] = {
         "mode": "client",
-        "connect": {"endpoints": list(connect)},
+        "connect": {"endpoints": list(connect), "retry": dict(RECONNECT)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
             "link": {"protocols": ["tls"], "tls": tls_conf, "tx": _transport(lease_ms, keep_alive)}
