@@ -252,3 +252,80 @@ def assert_formation(trajectory: Path, scenario: Path, last_s: float = 2.0) -> N
         assert abs(e_d[0]) / D > 0.08, "the test scenario must start off the formation"
         assert np.max(np.abs(e_b[tail])) < math.radians(3.0), f.name
         assert np.max(np.abs(e_d[tail])) / D < 0.06, f.name
+
+
+# ----------------------------------------------------------------------------------------------
+# the lease: a frozen process is noticed in about 2 s, not Zenoh's default 10 s
+
+
+def test_default_lease_in_configs(tmp_path: Path) -> None:
+    from omniform.bus import DEFAULT_LEASE_MS, BusOptions, make_config
+
+    conf = make_config(BusOptions(mode="client", connect=("tcp/127.0.0.1:7447",)))
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == DEFAULT_LEASE_MS <= 2000
+    f = tmp_path / "z.json5"
+    f.write_text("{ transport: { link: { tx: { lease: 5000 } } } }")
+    assert json.loads(make_config(BusOptions(config=f)).get_json("transport/link/tx/lease")) == 5000
+    over = make_config(BusOptions(config=f, lease_ms=1500))
+    assert json.loads(over.get_json("transport/link/tx/lease")) == 1500
+
+
+FROZEN_CLIENT = """
+import sys, time
+import zenoh
+from omniform.bus import BusOptions, make_config
+with zenoh.open(make_config(BusOptions(mode="client", connect=(sys.argv[1],)))) as s:
+    token = s.liveliness().declare_token("omniform/lease/alive/frozen")
+    print("up", flush=True)
+    time.sleep(120)
+"""
+
+
+@pytest.mark.slow
+def test_a_frozen_process_is_noticed_within_the_lease() -> None:
+    import signal
+    import sys
+    import threading
+    import time
+
+    import zenoh
+    from procs import omniform_cmd
+
+    from omniform.bus import DEFAULT_KEEP_ALIVE, DEFAULT_LEASE_MS, BusOptions, make_config
+
+    lease = DEFAULT_LEASE_MS / 1000.0
+    (port,) = free_ports(1)
+    ep = f"tcp/127.0.0.1:{port}"
+    events: list[tuple[str, float]] = []
+    cond = threading.Condition()
+
+    def on_alive(sample: Any) -> None:
+        with cond:
+            events.append((str(sample.kind), time.monotonic()))
+            cond.notify_all()
+
+    with ProcGroup() as g:
+        router = g.spawn(omniform_cmd("router", "--listen", ep), name="router")
+        router.wait_for_line("listening on", timeout=30)
+        client = g.spawn([sys.executable, "-c", FROZEN_CLIENT, ep], name="frozen")
+        client.wait_for_line("up", timeout=30)
+        with zenoh.open(make_config(BusOptions(mode="client", connect=(ep,)))) as s:
+            sub = s.liveliness().declare_subscriber(
+                "omniform/lease/alive/*", on_alive, history=True
+            )
+            with cond:
+                assert cond.wait_for(lambda: any("PUT" in k for k, _ in events), 10.0)
+            client.signal(signal.SIGSTOP)
+            t_freeze = time.monotonic()
+            try:
+                with cond:
+                    gone = cond.wait_for(lambda: any("DELETE" in k for k, _ in events), 15.0)
+            finally:
+                client.signal(signal.SIGCONT)
+            assert gone, "the frozen client's token never went away"
+            t_gone = next(t for k, t in events if "DELETE" in k)
+            noticed = t_gone - t_freeze
+            print(f"frozen client noticed after {noticed:.2f} s (lease {lease:g} s)")
+            # no sooner than the lease minus one keep-alive interval, no later than lease + 1 s
+            assert lease * (1.0 - 1.0 / DEFAULT_KEEP_ALIVE) - 0.1 <= noticed <= lease + 1.0
+            sub.undeclare()
