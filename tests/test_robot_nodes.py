@@ -510,3 +510,29 @@ def test_perception_overrides_are_typed_and_checked() -> None:
         perception_config({"window": "eight"})
     with pytest.raises(FollowerError, match="reacquire"):
         perception_config({"reacquire": "maybe"})
+
+
+def test_robot_cli_refuses_bad_input_before_opening_a_session(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import argparse
+
+    from omniform.robots import cli
+
+    parser = argparse.ArgumentParser()
+    cli.configure(parser)
+
+    def run(*argv: str) -> tuple[int, str]:
+        rc = cli.run_cli(parser.parse_args(list(argv)))
+        return rc, capsys.readouterr().err
+
+    rc, err = run("leader", "follower1", "paper-line")
+    assert rc == 2 and "is a follower, not a leader" in err
+    rc, err = run("follower", "nobody", "paper-line")
+    assert rc == 2 and "nobody" in err
+    rc, err = run("follower", "follower1", "paper-line", "--perception", "window=ten")
+    assert rc == 2 and "window" in err
+    rc, err = run("follower", "follower1", "paper-line", "--perception", "oops")
+    assert rc == 2 and "FIELD=VALUE" in err
+    rc, err = run("follower", "follower1", "paper-line", "--connect", "nonsense")
+    assert rc == 2 and "endpoint" in err
