@@ -89,6 +89,8 @@ class BodyModel:
             bottom points under one rigid motion, ``1 - lambda_top / lambda_bottom`` (motion goes
             as ``1 / lambda``): how differently tracks on one robot may move.
         slope: ``(K,)`` ``d r_reference / d r_centroid`` (for :meth:`velocity`).
+        bearing: how :meth:`reference_midrange` takes the bearing: ``"midrange"`` of the
+            points' angular extremes, or ``"centroid"``.
         r_reference: ``(K,)`` radius of the reference point (body centre) at the same distance.
         extent: ``(K,)`` image size (largest span, calibrated) of the robot there.
         distance: ``(K,)`` the ground distances tabulated (m).
@@ -101,6 +103,7 @@ class BodyModel:
     r_midrange: FloatArray
     flow_spread: FloatArray
     slope: FloatArray
+    bearing: str = "centroid"
 
     @classmethod
     def build(
@@ -169,9 +172,13 @@ class BodyModel:
         rr = np.hypot(p[..., 0], p[..., 1])
         mid = 0.5 * (rr.min(axis=-1) + rr.max(axis=-1))
         r_ref = np.interp(mid, self.r_midrange, self.r_reference)
-        rc = np.hypot(c[..., 0], c[..., 1])
-        scale = np.where(rc > 0, r_ref / np.where(rc > 0, rc, 1.0), 1.0)
-        return np.asarray(c * scale[..., None])
+        a_c = np.arctan2(c[..., 1], c[..., 0])
+        if self.bearing == "midrange":
+            # bearing: mid-point of the angular extremes (the silhouette is symmetric about the
+            # radial plane through the body centre, whatever the points' density)
+            da = np.angle(np.exp(1j * (np.arctan2(p[..., 1], p[..., 0]) - a_c[..., None])))
+            a_c = a_c + 0.5 * (da.min(axis=-1) + da.max(axis=-1))
+        return np.stack([r_ref * np.cos(a_c), r_ref * np.sin(a_c)], axis=-1)
 
     def reference(self, centroid: ArrayLike) -> FloatArray:
         """Group centroids ``(N, 2)`` (calibrated) -> reference points ``(N, 2)``."""
@@ -364,6 +371,23 @@ class LeaderTrack:
         elif self.t - self.t_update > self.params.lost_after:
             self._lost = True
         return TrackStep(chosen >= 0, self._lost, chosen, m2)
+
+    def hold(self, t: float) -> None:
+        """A static scene (the follower does not move and nothing moves in its image): absence
+        of a measurement is no evidence that the leader left, so advance to ``t`` without
+        process noise and without counting towards the loss bound; the leader stands still, so
+        ``d = 0`` (its uncertainty is reset to the initial one)."""
+        if not math.isfinite(t) or t < self.t:
+            raise TrackError(f"time went backwards: {self.t} -> {t}")
+        self.t = float(t)
+        if not self._lost:
+            self.t_update = self.t
+        self.kf.x[2:, 0] = 0.0
+        P = self.kf.P.copy()
+        P[:2, 2:] = 0.0
+        P[2:, :2] = 0.0
+        P[2:, 2:] = np.eye(2) * self.params.init_d_std**2
+        self.kf.P = P
 
     def reset(self, xy0: ArrayLike, t: float, d0: ArrayLike | None = None) -> None:
         """Re-initialise (e.g. re-acquisition after a loss)."""

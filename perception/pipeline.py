@@ -96,6 +96,8 @@ class PerceptionConfig:
         image_bias_px: the same for rendered frames: KLT corners are sparse and uneven on a
             robot's image, and some sit on its silhouette, so one frame's reference point
             wanders by a few pixels as tracks come and go.
+        static_speed: below this |v_f| (m/s) and |omega_f| (rad/s), with no moving group in the
+            image, the scene is static: the leader track holds (a standing leader is not lost).
     """
 
     window: int = 10
@@ -118,6 +120,7 @@ class PerceptionConfig:
     reference: str = "midrange"
     reference_bias_px: float = 0.5
     image_bias_px: float = 4.0
+    static_speed: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -479,7 +482,17 @@ class FollowerPerception:
             k0 = int(np.argmin([np.linalg.norm(gr.reference - want) for gr in groups]))
             self.track.reset(groups[k0].reference, t, groups[k0].d)
         if self.track is not None:
-            if t > self.track.t:
+            static = (
+                F >= 2
+                and int(bg.sum()) >= 3
+                and not groups
+                and abs(float(u_f[0])) < cfg.static_speed
+                and abs(float(u_f[1])) < cfg.static_speed
+            )
+            if t > self.track.t and static:
+                # nothing moves: no evidence about the leader either way (it stands still)
+                self.track.hold(t)
+            elif t > self.track.t:
                 Hx = interaction_matrix(self.track.xy, cam.xi, -self.ref_depth)
                 ego_rate = Hx @ u_f
                 Z = np.array(z_list).reshape(-1, 4)

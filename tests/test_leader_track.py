@@ -114,6 +114,20 @@ def test_declared_lost_after_the_bound() -> None:
     assert not res.ok and res.m2[0] > params.gate_chi2
 
 
+def test_hold_is_not_a_loss() -> None:
+    """A static scene holds the track: no loss however long, the position kept, d zeroed."""
+    tr = LeaderTrack(np.array([0.6, 0.1]), 0.0, TrackParams(lost_after=0.5))
+    for k in range(1, 60):
+        tr.hold(k * DT)
+    assert not tr.lost
+    np.testing.assert_allclose(tr.xy, [0.6, 0.1])
+    np.testing.assert_allclose(tr.d, 0.0)
+    res = tr.step(60 * DT, np.zeros(2), np.array([[0.6, 0.1, 0.0, 0.0]]), _R()[None])
+    assert res.ok
+    with pytest.raises(TrackError, match="backwards"):
+        tr.hold(0.0)
+
+
 @given(
     seed=st.integers(0, 2**16),
     steps=st.integers(1, 40),

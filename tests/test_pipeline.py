@@ -204,6 +204,36 @@ def test_lost_when_the_leader_disappears() -> None:
     )
 
 
+def test_standing_leader_is_not_lost() -> None:
+    """Everyone stands still for 2 s (twice ``lost_after``): nothing moves in the image, no
+    measurement, but no evidence of a loss either; when the leader drives off again it is
+    re-associated at once."""
+    xi = 1.0
+    cam, perc = _perception(xi, POSES, 1, 0, 0.5)
+    fw = FeatureWorld(cam, WORLD.robot_radius, WORLD.robot_height, 3, seed=3)
+    rng = np.random.default_rng(4)
+    poses = POSES.copy()
+    still = np.zeros_like(U)
+    oks = []
+    for k in range(80):
+        t = k * DT
+        est = perc.process_features(*_ids_uv(fw.observe(poses, 1, 0.5, rng)), t)
+        assert not est.lost, k
+        oks.append(est.ok)
+        u = U if (k < 20 or k >= 60) else still
+        poses = np.array([step(poses[i], u[i], DT) for i in range(3)])
+    assert all(oks[12:20])
+    assert not any(oks[32:60])  # once the window (11 frames) holds no motion
+    assert all(oks[64:])
+    xy, _ = _truth(poses, U, 1, 0, xi)
+    assert perc.track is not None
+    assert np.linalg.norm(perc.track.xy - xy) * cam.focal_px < 5.0
+
+
+def _ids_uv(fr):
+    return fr.ids, fr.uv
+
+
 def test_rendered_frames() -> None:
     """Rendered mono8 frames through KLT (paper-line geometry, xi = 1): the leader is tracked in
     every frame once the window is full; the reference point within 12 px (median; the
