@@ -38,6 +38,7 @@ from typing import IO, Any
 import numpy as np
 
 from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
+from omniform.deploy.restart import Restarter, RestartPolicy
 from omniform.deploy.scenario import Scenario, ScenarioError, load_scenario
 from omniform.deploy.supervisor import Child, Supervisor, omniform_argv
 from omniform.perception.camera import ground_distance_for_radius
@@ -355,9 +356,11 @@ def launch(
     stream: IO[str] | None = None,
     startup_timeout: float = 90.0,
     follower_args: Sequence[str] = (),
+    restart: RestartPolicy | None = None,
 ) -> RunResult:
     """Run a scenario end to end (see the module docstring); never leaves a child behind.
-    ``follower_args``: extra ``omniform robot follower`` flags (``--coast``, ``--perception``)."""
+    ``follower_args``: extra ``omniform robot follower`` flags (``--coast``, ``--perception``).
+    ``restart``: restart a robot process that dies mid-run (``deploy/restart.py``)."""
     sc = load_scenario(scenario_arg)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -377,6 +380,8 @@ def launch(
     old_term = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
     sup = Supervisor(out / "logs")
     robots: list[Child] = []
+    # restart policy (deploy/restart.py): a robot that dies mid-run is started again
+    restarter = Restarter(sup, restart) if restart is not None and restart.max_restarts else None
     world: Child | None = None
     router: Child | None = None
     session: Any = None
@@ -421,7 +426,15 @@ def launch(
                 break
             with monitor.lock:
                 over = monitor.done
-            for c in robots:
+            for i, c in enumerate(robots):
+                if restarter is not None and not over and c.name not in res.died:
+                    # -- restart policy (deploy/restart.py): back off, restart, or give up
+                    n_events = len(restarter.events)
+                    kept = restarter.check(c)
+                    res.problems += [str(ev) for ev in restarter.events[n_events:]]
+                    if kept is not None:
+                        robots[i] = kept
+                        continue
                 rc = c.poll()
                 # leaving after the world's "done" with status 0 is the normal end
                 if rc is not None and c.name not in res.died and not (over and rc == 0):
@@ -556,6 +569,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
         metavar="FIELD=VALUE",
         help="followers: PerceptionConfig override, e.g. reacquire=true (repeatable)",
     )
+    parser.add_argument(
+        "--restarts",
+        type=int,
+        default=0,
+        metavar="N",
+        help="restart a robot process that dies mid-run, at most N times each (default 0)",
+    )
+    parser.add_argument(
+        "--restart-delay",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="first restart after S s, doubling per attempt up to 10 s (default 0.5)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--quiet", "-q", action="store_true", help="no progress, no summary")
 
@@ -584,6 +611,14 @@ def run_cli(args: argparse.Namespace) -> int:
         except FollowerError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    try:
+        restart = RestartPolicy(
+            max_restarts=int(getattr(args, "restarts", 0) or 0),
+            initial_delay=float(getattr(args, "restart_delay", 0.5)),
+        )
+    except ValueError as exc:
+        print(f"error: --restarts/--restart-delay: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     res = launch(
         sc.source,
         out,
@@ -591,6 +626,7 @@ def run_cli(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         plots=not args.no_plots,
         follower_args=follower_args,
+        restart=restart,
     )
     for p in res.problems:
         print(f"omniform run: {p}", file=sys.stderr)

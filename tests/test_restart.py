@@ -1,0 +1,139 @@
+"""The launcher's restart policy: bounded retries with backoff, and (slow) a SIGKILLed follower
+that the launcher restarts and that re-acquires its leader."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from procs import ProcGroup, omniform_cmd
+from test_netns import Tail, in_formation
+
+from omniform.deploy.restart import Restarter, RestartPolicy
+from omniform.deploy.scenario import load_scenario
+from omniform.deploy.supervisor import Supervisor
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_backoff_is_exponential_and_capped() -> None:
+    p = RestartPolicy(max_restarts=8, initial_delay=0.5, factor=2.0, max_delay=5.0)
+    assert [p.delay(i) for i in range(6)] == [0.5, 1.0, 2.0, 4.0, 5.0, 5.0]
+    assert RestartPolicy(max_restarts=1, factor=1.0).delay(10) == 0.5
+    for bad in ({"max_restarts": -1}, {"factor": 0.5}, {"initial_delay": float("nan")}):
+        with pytest.raises(ValueError):
+            RestartPolicy(**bad)
+
+
+def test_a_crashing_child_is_restarted_a_bounded_number_of_times(tmp_path: Path) -> None:
+    policy = RestartPolicy(max_restarts=2, initial_delay=0.2, factor=2.0)
+    with Supervisor(tmp_path / "logs") as sup:
+        child = sup.spawn("crasher", [sys.executable, "-c", "import sys; sys.exit(3)"])
+        r = Restarter(sup, policy)
+        deadline = time.monotonic() + 20.0
+        kept = r.check(child)
+        while kept is not None and time.monotonic() < deadline:
+            time.sleep(0.02)
+            kept = r.check(kept)
+        assert kept is None, "the restarter never gave up"
+        assert r.gave_up == {"crasher": 3}
+        assert [e.attempt for e in r.events] == [1, 2]
+        for e, want in zip(r.events, (0.2, 0.4), strict=True):
+            assert e.exit_code == 3
+            assert want <= e.restarted_at - e.died_at < want + 1.0
+        assert len(sup.children) == 3  # the first one and two restarts
+        assert "restarted crasher (attempt 2/2)" in str(r.events[-1])
+    assert all(c.poll() is not None for c in sup.children)
+
+
+def test_no_policy_means_no_restart(tmp_path: Path) -> None:
+    with Supervisor(tmp_path / "logs") as sup:
+        child = sup.spawn("once", [sys.executable, "-c", "pass"])
+        child.popen.wait(20)
+        r = Restarter(sup, RestartPolicy())
+        assert r.check(child) is None and r.gave_up == {"once": 0} and not r.events
+
+
+def _robot_pid(name: str, token: str) -> int:
+    """The PID of the ``omniform robot ... NAME`` process whose command line has ``token``."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            args = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"robot" in args and name.encode() in args and any(token.encode() in a for a in args):
+            found.append(int(entry))
+    assert len(found) == 1, found
+    return found[0]
+
+
+@pytest.mark.slow
+def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) -> None:
+    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
+    text = text.replace('encoding = "mono8"', 'encoding = "features"')
+    # a slow leader: it drives on while the follower restarts (the new process knows only the
+    # start poses to initialise its leader track)
+    text = text.replace("schedule = [[0.0, 0.3, 0.0]]", "schedule = [[0.0, 0.1, 0.0]]")
+    scenario = tmp_path / "restart-two.toml"
+    scenario.write_text(text, encoding="utf-8")
+    sc = load_scenario(scenario)
+    out = tmp_path / "out"
+    tail = Tail(out / "trajectory.csv", sc.names)
+    cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
+    with ProcGroup() as g:
+        run = g.spawn(cmd, name="run")
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            tail.poll()
+            k = tail.last()
+            if k >= 0 and tail.t[k] >= 4.0:
+                break
+            assert run.returncode is None, run.output()
+            time.sleep(0.05)
+        k_kill = tail.last()
+        assert all(in_formation(sc, tail.rows[k_kill], f) for f in ("left", "right"))
+        os.kill(_robot_pid("right", str(scenario)), signal.SIGKILL)
+        t_kill = time.monotonic()
+        k_back = k_stop = None
+        while time.monotonic() < deadline and run.returncode is None:
+            tail.poll()
+            for k in tail.complete():
+                if k <= k_kill:
+                    continue
+                src, v = tail.rows[k]["right"][5], tail.rows[k]["right"][3:5]
+                if k_stop is None and src != "ok":
+                    k_stop = k
+                    assert v == (0.0, 0.0)
+                moving = tail.rows[k]["right"][3] > 0.0
+                if k_stop is not None and k_back is None and k > k_stop and src == "ok" and moving:
+                    k_back = k if in_formation(sc, tail.rows[k], "right") else None
+            if k_back is not None:
+                break
+            time.sleep(0.05)
+        assert k_stop is not None, "the killed follower never stopped"
+        assert k_back is not None, "the restarted follower never re-acquired its leader"
+        reacquire_wall = tail.seen_at[k_back] - t_kill
+        reacquire_sim = tail.t[k_back] - tail.t[k_stop]
+        rc = run.wait(150.0)
+    tail.poll()  # the whole file now
+    err = "\n".join(run.stderr)
+    print(f"restart figures: re-acquired {reacquire_wall:.2f} s wall after SIGKILL "
+          f"({reacquire_sim:.2f} s sim after it stopped)")  # fmt: skip
+    assert "restarted right (attempt 1/2)" in err, run.output()
+    assert rc == 0, run.output()
+    # while it was gone the others carried on
+    ticks = tail.complete()
+    k_first = next(k for k in ticks if k > k_stop and tail.rows[k]["right"][5] == "ok")
+    gone = [k for k in ticks if k_stop <= k < k_first]
+    assert gone and all(tail.rows[k]["right"][3:5] == (0.0, 0.0) for k in gone)
+    assert all(tail.rows[k]["left"][5] == "ok" for k in ticks if k_stop <= k < k_back)
+    # and it holds its place until the end
+    last = tail.complete()[-2]  # the final tick K has nothing applied
+    assert in_formation(sc, tail.rows[last], "right")
