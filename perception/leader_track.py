@@ -89,6 +89,7 @@ class BodyModel:
             bottom points under one rigid motion, ``1 - lambda_top / lambda_bottom`` (motion goes
             as ``1 / lambda``): how differently tracks on one robot may move.
         slope: ``(K,)`` ``d r_reference / d r_centroid`` (for :meth:`velocity`).
+        r_outer: ``(K,)`` outermost image radius of the silhouette (the far rim of the top).
         bearing: how :meth:`reference_midrange` takes the bearing: ``"midrange"`` of the
             points' angular extremes, or ``"centroid"``.
         r_reference: ``(K,)`` radius of the reference point (body centre) at the same distance.
@@ -103,6 +104,7 @@ class BodyModel:
     r_midrange: FloatArray
     flow_spread: FloatArray
     slope: FloatArray
+    r_outer: FloatArray
     bearing: str = "centroid"
 
     @classmethod
@@ -127,19 +129,23 @@ class BodyModel:
             raise TrackError("need 0 < robot_height < mount_height and robot_radius > 0")
         ref_depth = mount_height - robot_height / 2
         Ds = np.geomspace(2.0 * robot_radius, max_distance, n)
-        rc, rf, ex, rm = [], [], [], []
+        rc, rf, ex, rm, ro = [], [], [], [], []
         for D in Ds:
             xy, w = _body_samples(float(D), robot_radius, robot_height, mount_height, xi, density)
             c = np.sum(w[:, None] * xy, axis=0) / np.sum(w)
             rc.append(float(c[0]))
             rr = np.hypot(xy[:, 0], xy[:, 1])
             rm.append(0.5 * float(rr.min() + rr.max()))
+            ro.append(float(rr.max()))
             rf.append(float(radius_for_ground_distance(D, xi, ref_depth)))
             ex.append(float(max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1]))))
         r_c = np.array(rc)
         r_m = np.array(rm)
+        r_o = np.array(ro)
         # keep the monotone part (beyond the horizon the maps saturate)
-        keep = np.concatenate([[True], (np.diff(r_c) > 1e-9) & (np.diff(r_m) > 1e-9)])
+        keep = np.concatenate(
+            [[True], (np.diff(r_c) > 1e-9) & (np.diff(r_m) > 1e-9) & (np.diff(r_o) > 1e-9)]
+        )
         keep = np.cumprod(keep).astype(bool)
         d_top, d_bot = mount_height - robot_height, mount_height
         lam_t = d_top + xi * np.hypot(Ds, d_top)
@@ -154,6 +160,7 @@ class BodyModel:
             r_m[keep],
             spread[keep],
             np.gradient(r_f, r_c[keep]),
+            r_o[keep],
         )
 
     def spread_at(self, r: ArrayLike) -> FloatArray:
@@ -167,11 +174,23 @@ class BodyModel:
         ``(n, 2)`` one group in one frame or ``(F, n, 2)`` over frames) -> ``(..., 2)``: the
         bearing of the centroid, the radius mapped from the mid-point of the points' radial
         extremes through the silhouette table (independent of the point density)."""
+        return self._reference_extremes(points, outer_only=False)
+
+    def reference_outer(self, points: ArrayLike) -> FloatArray:
+        """As :meth:`reference_midrange` but from the outermost radius alone (the far rim of
+        the top, well covered by tracks when the top is seen nearly edge-on; the inner extreme,
+        the bottom rim against the ground, is often untracked on rendered frames)."""
+        return self._reference_extremes(points, outer_only=True)
+
+    def _reference_extremes(self, points: ArrayLike, outer_only: bool) -> FloatArray:
         p = np.asarray(points, dtype=np.float64)
         c = p.mean(axis=-2)
         rr = np.hypot(p[..., 0], p[..., 1])
-        mid = 0.5 * (rr.min(axis=-1) + rr.max(axis=-1))
-        r_ref = np.interp(mid, self.r_midrange, self.r_reference)
+        if outer_only:
+            r_ref = np.interp(rr.max(axis=-1), self.r_outer, self.r_reference)
+        else:
+            mid = 0.5 * (rr.min(axis=-1) + rr.max(axis=-1))
+            r_ref = np.interp(mid, self.r_midrange, self.r_reference)
         a_c = np.arctan2(c[..., 1], c[..., 0])
         if self.bearing == "midrange":
             # bearing: mid-point of the angular extremes (the silhouette is symmetric about the

@@ -14,6 +14,7 @@ the window), ``segmentation`` (paper baseline or robust), ``egomotion`` (13)-(14
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -89,8 +90,14 @@ class PerceptionConfig:
         self_mask_margin_px: margin added to the disc that masks the robot's own body.
         velocity_frames: L, the last frames over which image velocities and u_f are taken
             (u_f is estimated for each of the L - 1 steps; the reported u_f is the last one).
-        reference: how a group's reference point is found, ``"midrange"`` (silhouette
-            extremes, density-free) or ``"centroid"`` (centroid through the density table).
+        reference: how a group's reference point is found on features frames, ``"midrange"``
+            (silhouette extremes, density-free), ``"outer"`` (the outermost extreme alone) or
+            ``"centroid"`` (centroid through the density table).
+        reference_image: the same for rendered frames (default ``"outer"``: the bottom rim of a
+            robot against the ground rarely yields KLT corners, the far rim of its top does).
+        velocity_from: the reference point's image velocity from the median of the group's
+            track velocities mapped through the body model (``"tracks"``) or from the slope of
+            the per-frame reference points (``"reference"``, noisier).
         reference_bias_px: model allowance in the reference point's measurement noise
             (features frames).
         image_bias_px: the same for rendered frames: KLT corners are sparse and uneven on a
@@ -118,6 +125,8 @@ class PerceptionConfig:
     self_mask_margin_px: float = 4.0
     velocity_frames: int = 4
     reference: str = "midrange"
+    reference_image: str = "outer"
+    velocity_from: str = "tracks"
     reference_bias_px: float = 0.5
     image_bias_px: float = 4.0
     static_speed: float = 0.02
@@ -273,13 +282,18 @@ class FollowerPerception:
     def body(self, density: str) -> BodyModel:
         """The body model for ``"surface"`` (features) or ``"image"`` (rendered) track densities."""
         if density not in self._bodies:
-            self._bodies[density] = BodyModel.build(
+            body = BodyModel.build(
                 self.camera.xi,
                 self.camera.mount_height,
                 self.world.robot_radius,
                 self.world.robot_height,
                 density=density,
             )
+            if density == "image":
+                # KLT corners cluster on a robot's texture: the bearing from the angular
+                # extremes (the silhouette is symmetric about the radial plane)
+                body = dataclasses.replace(body, bearing="midrange")
+            self._bodies[density] = body
         return self._bodies[density]
 
     def initial_position(self) -> FloatArray | None:
@@ -434,8 +448,11 @@ class FollowerPerception:
             mc = m & core
             Pg = win.positions[mc] if int(mc.sum()) >= 3 else win.positions[m]  # (cnt', F, 2)
             c = Pg[:, -1, :].mean(axis=0)
-            if cfg.reference == "midrange":
+            mode = cfg.reference if density == "surface" else cfg.reference_image
+            if mode == "midrange":
                 refs = body.reference_midrange(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))
+            elif mode == "outer":
+                refs = body.reference_outer(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))
             else:
                 refs = body.reference(Pg[:, F - L :, :].mean(axis=0))
             ref = refs[-1]
@@ -444,7 +461,10 @@ class FollowerPerception:
                 # tracks on the silhouette, which partly follow the background behind it
                 vt = np.einsum("f,nfk->nk", tc, Pg[:, F - L :, :]) / stt
                 mf = np.median(vt, axis=0)
-                v_ref = body.velocity(c, mf)[0]
+                if cfg.velocity_from == "reference":
+                    v_ref = np.einsum("f,fk->k", tc, refs) / stt
+                else:
+                    v_ref = body.velocity(c, mf)[0]
             else:
                 v_ref = np.zeros(2)
                 mf = np.zeros(2)
