@@ -234,12 +234,11 @@ def _ids_uv(fr):
     return fr.ids, fr.uv
 
 
-def test_rendered_frames() -> None:
-    """Rendered mono8 frames through KLT (paper-line geometry, xi = 1): the leader is tracked in
-    every frame once the window is full; the reference point within 12 px (median; the
-    texture's corners are sparse on a robot, so the silhouette extremes are inside it) and d
-    within 50% of |d|."""
-    xi = 1.0
+@pytest.mark.parametrize("xi", [0.0, 0.5, 1.0])
+def test_rendered_frames(xi: float) -> None:
+    """Rendered mono8 frames through KLT: the leader is tracked in every frame once the
+    window is full; the reference point within 4 px (median; from the outermost rim and the
+    angular extremes of the leader's tracks, ~1 px measured) and d within 30% of |d|."""
     cam, perc = _perception(xi, POSES, 1, 0, 0.3)
     rnd = Renderer(cam, WORLD.robot_radius, WORLD.robot_height, seed=3)
 
@@ -249,9 +248,9 @@ def test_rendered_frames() -> None:
     errs, derrs, ests, _ = _run(observe, perc, POSES, U, 1, 0, xi, 40, image=True)
     assert sum(e.ok for e in ests[15:]) >= 0.9 * len(ests[15:])
     assert not any(e.lost for e in ests)
-    assert np.median(errs[15:]) < 12.0
+    assert np.median(errs[15:]) < 4.0
     d_mag = np.linalg.norm(_truth(POSES, U, 1, 0, xi)[1])
-    assert np.median(derrs[15:]) < 0.5 * d_mag
+    assert np.median(derrs[15:]) < 0.3 * d_mag
     assert ests[-1].n_tracks >= 150
 
 
