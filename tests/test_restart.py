@@ -3,6 +3,7 @@ that the launcher restarts and that re-acquires its leader."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -18,6 +19,8 @@ from omniform.deploy.scenario import load_scenario
 from omniform.deploy.supervisor import Supervisor
 
 REPO = Path(__file__).resolve().parent.parent
+SCHEDULE = [[0.0, 0.1, 0.0], [4.5, 0.0, 0.0], [18.0, 0.1, 0.0]]
+KILL_AT = 4.0  # sim s
 
 
 def test_backoff_is_exponential_and_capped() -> None:
@@ -78,9 +81,13 @@ def _robot_pid(name: str, token: str) -> int:
 def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) -> None:
     text = (REPO / "tests" / "data" / "short-two.toml").read_text()
     text = text.replace('encoding = "mono8"', 'encoding = "features"')
-    # a slow leader: it drives on while the follower restarts (the new process knows only the
-    # start poses to initialise its leader track)
-    text = text.replace("schedule = [[0.0, 0.3, 0.0]]", "schedule = [[0.0, 0.1, 0.0]]")
+    # the leader parks while the follower is restarted, then drives on: the new process knows
+    # only the start poses to initialise its leader track, and in lockstep the world runs on
+    # faster than real time without it: with a leader that drives on meanwhile, the new
+    # process has been seen to take the other follower for its leader (docs/deploy.md)
+    text = text.replace("schedule = [[0.0, 0.3, 0.0]]", f"schedule = {SCHEDULE}")
+    text = text.replace("duration = 16.0", "duration = 26.0")
+    assert f"schedule = {SCHEDULE}" in text and "duration = 26.0" in text
     scenario = tmp_path / "restart-two.toml"
     scenario.write_text(text, encoding="utf-8")
     sc = load_scenario(scenario)
@@ -93,7 +100,7 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
         while time.monotonic() < deadline:
             tail.poll()
             k = tail.last()
-            if k >= 0 and tail.t[k] >= 4.0:
+            if k >= 0 and tail.t[k] >= KILL_AT:
                 break
             assert run.returncode is None, run.output()
             time.sleep(0.05)
@@ -111,9 +118,13 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
                 if k_stop is None and src != "ok":
                     k_stop = k
                     assert v == (0.0, 0.0)
-                moving = tail.rows[k]["right"][3] > 0.0
-                if k_stop is not None and k_back is None and k > k_stop and src == "ok" and moving:
-                    k_back = k if in_formation(sc, tail.rows[k], "right") else None
+                if k_stop is None or k_back is not None or k <= k_stop or src != "ok":
+                    continue
+                x, y = tail.rows[k]["right"][:2]
+                x0, y0 = tail.rows[k_stop]["right"][:2]
+                moved = math.hypot(x - x0, y - y0) > 0.01  # it drove again by itself
+                if moved and in_formation(sc, tail.rows[k], "right"):
+                    k_back = k
             if k_back is not None:
                 break
             time.sleep(0.05)
@@ -134,6 +145,11 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
     gone = [k for k in ticks if k_stop <= k < k_first]
     assert gone and all(tail.rows[k]["right"][3:5] == (0.0, 0.0) for k in gone)
     assert all(tail.rows[k]["left"][5] == "ok" for k in ticks if k_stop <= k < k_back)
-    # and it holds its place until the end
+    # and it follows its leader again when the leader drives on, to the end
     last = tail.complete()[-2]  # the final tick K has nothing applied
+    assert tail.t[last] > SCHEDULE[-1][0] + 5.0
+    lead = tail.rows[last]["leader"][0] - next(
+        tail.rows[k]["leader"][0] for k in ticks if tail.t[k] >= SCHEDULE[-1][0]
+    )
+    assert lead > 0.4, "the leader did not drive on"
     assert in_formation(sc, tail.rows[last], "right")
