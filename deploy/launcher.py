@@ -418,7 +418,18 @@ def launch(
                 raise LaunchError(f"robots not up after {startup_timeout} s: {sorted(names - up)}")
             time.sleep(0.05)
         t_world = time.monotonic()
-        while world.running:
+        while True:
+            if not world.running:
+                if restarter is None or world.poll() == 0:
+                    break
+                # -- restart policy (deploy/restart.py): a crashed world resumes from its file
+                n_events = len(restarter.events)
+                resume = world.argv if "--resume" in world.argv else [*world.argv, "--resume"]
+                kept = restarter.check(world, argv=resume)
+                res.problems += [str(ev) for ev in restarter.events[n_events:]]
+                if kept is None:
+                    break
+                world = kept
             now = time.monotonic()
             if now - t_start > wall_budget:
                 res.timed_out = True

@@ -5,7 +5,8 @@ command line after ``delay(attempt)`` seconds (``initial * factor**attempt``, ca
 ``max_delay``), at most ``max_restarts`` times per robot; after that it stays dead and the run
 reports it. A restarted follower starts like a fresh one (its perception initialises its leader
 track from the scenario's start poses; the world stops waiting for it while its liveliness token is
-gone and waits again once the new process declares it).
+gone and waits again once the new process declares it). A crashed world is started again with
+``--resume``: it carries on from the last tick of its trajectory file (``deploy/resume.py``).
 
 :class:`Restarter` is the stateful part the launcher's supervision loop calls; the policy itself is
 a frozen dataclass with a pure :meth:`RestartPolicy.delay`.
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from omniform.deploy.supervisor import Child, Supervisor
@@ -91,7 +92,9 @@ class Restarter:
     gave_up: dict[str, int] = field(default_factory=dict)
     events: list[RestartEvent] = field(default_factory=list)
 
-    def check(self, child: Child) -> Child | None:
+    def check(self, child: Child, argv: Sequence[str] | None = None) -> Child | None:
+        """The child to keep watching: itself (running, or dead and backing off), its
+        replacement (started with ``argv``, default the child's own), or None (given up)."""
         rc = child.poll()
         if rc is None:
             return child
@@ -106,7 +109,7 @@ class Restarter:
         died = self.died_at.setdefault(name, now)
         if now - died < self.policy.delay(n):
             return child  # still backing off
-        new = self.supervisor.spawn(name, child.argv)
+        new = self.supervisor.spawn(name, child.argv if argv is None else list(argv))
         self.attempts[name] = n + 1
         del self.died_at[name]
         self.events.append(

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from procs import ProcGroup, omniform_cmd
 from test_netns import Tail, in_formation
@@ -153,3 +154,83 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
     )
     assert lead > 0.4, "the leader did not drive on"
     assert in_formation(sc, tail.rows[last], "right")
+
+
+def _world_pid(token: str) -> int:
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            args = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"world" in args and any(token.encode() in a for a in args) and b"run" not in args:
+            found.append(int(entry))
+    assert len(found) == 1, found
+    return found[0]
+
+
+@pytest.mark.slow
+def test_killed_world_is_restarted_and_the_robots_resume(tmp_path: Path) -> None:
+    from omniform.world_sim.trajectory import read_trajectory
+
+    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
+    text = text.replace('encoding = "mono8"', 'encoding = "features"')
+    text = text.replace("duration = 16.0", "duration = 12.0")
+    scenario = tmp_path / "world-restart.toml"
+    scenario.write_text(text, encoding="utf-8")
+    sc = load_scenario(scenario)
+    out = tmp_path / "out"
+    tail = Tail(out / "trajectory.csv", sc.names)
+    cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
+    with ProcGroup() as g:
+        run = g.spawn(cmd, name="run")
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            tail.poll()
+            k = tail.last()
+            if k >= 0 and tail.t[k] >= KILL_AT:
+                break
+            assert run.returncode is None, run.output()
+            time.sleep(0.05)
+        os.kill(_world_pid(str(scenario)), signal.SIGKILL)
+        t_kill = time.monotonic()
+        time.sleep(0.3)
+        tail.poll()
+        k_dead = tail.last()  # the last tick the dead world wrote
+        # the robots stay up while no world runs (and nothing moves: no tick is written)
+        for name in sc.names:
+            _robot_pid(name, str(scenario))
+        k_new = None
+        while time.monotonic() < deadline and run.returncode is None and k_new is None:
+            time.sleep(0.05)
+            if not (out / "trajectory.csv").exists():
+                continue
+            with open(out / "trajectory.csv", encoding="utf-8") as fh:
+                rows = fh.read().splitlines()
+            if rows and rows[-1].split(",")[0].isdigit() and int(rows[-1].split(",")[0]) > k_dead:
+                k_new = int(rows[-1].split(",")[0])
+        assert k_new is not None, run.output()
+        back_s = time.monotonic() - t_kill
+        rc = run.wait(150.0)
+    err = "\n".join(run.stderr)
+    print(f"world restart figures: ticks again {back_s:.2f} s wall after SIGKILL")
+    assert "restarted world (attempt 1/2)" in err, run.output()
+    assert rc == 0, run.output()
+    tr = read_trajectory(out / "trajectory.csv")
+    assert list(tr.ticks) == list(range(sc.world.steps + 1))  # one continuous run, no gap
+    # the resumed world integrated on from the dead one's last tick exactly
+    from omniform.robots.unicycle import step
+
+    for i, n in enumerate(tr.names):
+        want = step(tr.poses[i, k_dead], tr.commands[i, k_dead], sc.world.dt)
+        assert np.allclose(tr.poses[i, k_dead + 1], want, atol=1e-5), n
+    # after the restart every robot answers again (a tick the dead world had already sent may
+    # be missed once) and the followers end in formation
+    for i, n in enumerate(tr.names):
+        after = tr.sources[i, k_dead + 1 : -1]
+        assert np.sum(after != "ok") <= 1, (n, [s for s in after if s != "ok"])
+    last = {n: (*tr.poses[i, -2], 0.0, 0.0, "ok") for i, n in enumerate(tr.names)}
+    for f in ("left", "right"):
+        assert in_formation(sc, last, f)

@@ -49,7 +49,7 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -68,6 +68,9 @@ from omniform.wire import (
 )
 from omniform.world_sim.trajectory import TrajectoryRow, TrajectoryWriter
 from omniform.world_sim.world import TickReport, World
+
+if TYPE_CHECKING:
+    from omniform.deploy.resume import ResumePoint
 
 __all__ = [
     "FrameSource",
@@ -417,6 +420,7 @@ def run(
     stop: threading.Event | None = None,
     fsync: bool = True,
     on_ready: Callable[[], None] | None = None,
+    resume: ResumePoint | None = None,
 ) -> WorldStats:
     """Run the world of ``scenario`` on an open zenoh ``session`` (see the module docstring).
 
@@ -434,6 +438,7 @@ def run(
         stop: set it to end the run at the next tick boundary.
         fsync: fsync the trajectory every tick (SIGKILL loses at most the last tick).
         on_ready: called once the startup wait is over, just before tick 0.
+        resume: carry on after the last complete tick of a crashed run (``deploy/resume.py``).
     """
     import zenoh
 
@@ -453,6 +458,8 @@ def run(
     out.mkdir(parents=True, exist_ok=True)
 
     world = World(scenario)
+    # --resume (deploy/resume.py): carry on after the last complete tick of a crashed world
+    k_start = resume.restore(world) if resume is not None else 0
     names = world.names
     followers = [world.index[r.name] for r in scenario.followers]
     stats = WorldStats(
@@ -532,10 +539,12 @@ def run(
                 stats.frames_published += 1
 
         writer = TrajectoryWriter(out / TRAJECTORY_FILE, fsync=fsync)
+        if resume is not None:
+            resume.replay(writer)
         warned_missed: set[str] = set()
         t0 = time.monotonic()
         try:
-            k = 0
+            k = k_start
             while k < n_ticks and not stop.is_set():
                 inbox.begin_tick(k)
                 publish_tick(k)
@@ -633,6 +642,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-fsync", action="store_true", help="flush the trajectory without fsync (faster)"
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="carry on the crashed run whose trajectory is in --out (from its last tick)",
+    )
     add_bus_arguments(parser)
 
 
@@ -671,6 +685,16 @@ def run_cli(args: argparse.Namespace) -> int:
     import zenoh
 
     frames = make_frame_source(scenario)  # before the session: a bad setup fails early
+    resume = None
+    if getattr(args, "resume", False):
+        from omniform.deploy.resume import ResumeError, load_resume
+
+        try:
+            resume = load_resume(Path(args.out) / TRAJECTORY_FILE, scenario, args.max_ticks)
+        except ResumeError as exc:
+            print(f"omniform world: --resume: {exc}", file=sys.stderr)
+            return 2
+        print(f"omniform world {keys.world}: resuming at tick {resume.next_tick}", flush=True)
 
     def ready() -> None:
         print(f"omniform world {keys.world}: running {clock}", flush=True)
@@ -696,6 +720,7 @@ def run_cli(args: argparse.Namespace) -> int:
             stop=stop,
             fsync=not args.no_fsync,
             on_ready=ready,
+            resume=resume,
         )
     finally:
         session.close()
