@@ -41,6 +41,7 @@ from omniform.robots.runtime import (
     payload_bytes,
     stop_on_signals,
     telemetry_publisher,
+    wait_matched,
 )
 from omniform.wire import (
     CameraFrame,
@@ -419,6 +420,8 @@ def run(
     clock_sub = session.declare_subscriber(keys.clock, on_clock)
     cmd_pub = command_publisher(session, keys.cmd_vel)
     est_pub = telemetry_publisher(session, keys.estimate)
+    # the token says "ready for tick 0": only once our commands can reach the world
+    wait_matched(cmd_pub, stop, b.first_wait)
     token = session.liveliness().declare_token(keys.alive)
     stats = node.stats
     last_msg = time.monotonic()

@@ -19,7 +19,13 @@ from typing import Any
 from omniform.bus import Keys
 from omniform.deploy.scenario import RobotSpec, Scenario
 from omniform.robots.mailbox import Latest
-from omniform.robots.runtime import LoopBounds, NodeStats, command_publisher, payload_bytes
+from omniform.robots.runtime import (
+    LoopBounds,
+    NodeStats,
+    command_publisher,
+    payload_bytes,
+    wait_matched,
+)
 from omniform.wire import Clock, CmdVel, WireError, decode_clock, encode
 
 __all__ = ["LeaderKeys", "LeaderNode", "run"]
@@ -95,6 +101,8 @@ def run(
     inbox: Latest[bytes] = Latest()
     sub = session.declare_subscriber(keys.clock, lambda s: inbox.put(payload_bytes(s)))
     pub = command_publisher(session, keys.cmd_vel)
+    # the token says "ready for tick 0": only once our commands can reach the world
+    wait_matched(pub, stop, b.first_wait)
     token = session.liveliness().declare_token(keys.alive)
     stats = node.stats
     last_msg = time.monotonic()

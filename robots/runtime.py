@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ __all__ = [
     "command_publisher",
     "stop_on_signals",
     "telemetry_publisher",
+    "wait_matched",
 ]
 
 
@@ -108,6 +110,25 @@ def telemetry_publisher(session: Any, key: str) -> Any:
         congestion_control=zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.DATA_LOW,
     )
+
+
+def wait_matched(pub: Any, stop: threading.Event, timeout: float, settle: float = 0.1) -> bool:
+    """Wait (at most ``timeout`` s, or until ``stop``) until ``pub`` has a matching subscriber,
+    then ``settle`` s more; whether it matched.
+
+    A robot declares its liveliness token only after this for its command publisher: the token
+    tells the world "send me tick 0 now", and a command published before the declarations have
+    gone round (the world's subscription known here, ours known there) can be lost silently."""
+    deadline = time.monotonic() + max(0.0, timeout)
+    while not stop.is_set():
+        st = pub.matching_status
+        if bool(getattr(st, "matching", st)):
+            stop.wait(settle)
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        stop.wait(0.01)
+    return False
 
 
 def payload_bytes(sample: Any) -> bytes:

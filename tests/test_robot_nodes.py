@@ -375,11 +375,20 @@ class FakeSample:
         return self._data
 
 
+class FakeMatching:
+    def __init__(self, matching: bool) -> None:
+        self.matching = matching
+
+
 class FakeEntity:
     def __init__(self, session: FakeSession, key: str) -> None:
         self.session = session
         self.key = key
         self.undeclared = False
+
+    @property
+    def matching_status(self) -> FakeMatching:
+        return FakeMatching(self.session.world_up)
 
     def put(self, data: bytes) -> None:
         self.session.published.append((self.key, data))
@@ -397,6 +406,7 @@ class FakeSession:
         self.tokens: list[str] = []
         self.published: list[tuple[str, bytes]] = []
         self.entities: list[FakeEntity] = []
+        self.world_up = True  # whether a (fake) world subscribes to the node's publishers
 
     def declare_subscriber(self, key: str, cb: Callable[[Any], None]) -> FakeEntity:
         self.subs[key] = cb
@@ -441,7 +451,7 @@ def test_follower_run_touches_only_its_keys_and_exits_on_done() -> None:
     )
     th.start()
     deadline = time.monotonic() + 5.0
-    while len(sess.subs) < 2 and time.monotonic() < deadline:
+    while not sess.tokens and time.monotonic() < deadline:
         time.sleep(0.002)
     assert set(sess.subs) == {keys.camera, keys.clock}
     assert set(sess.pubs) == {keys.cmd_vel, keys.estimate}
@@ -459,6 +469,26 @@ def test_follower_run_touches_only_its_keys_and_exits_on_done() -> None:
     cmds = [decode_cmd_vel(d) for k, d in sess.published if k == keys.cmd_vel]
     assert [c.seq for c in cmds] == [0, 1, 2]
     assert all(e.undeclared for e in sess.entities)
+
+
+def test_token_only_once_commands_can_reach_the_world() -> None:
+    n, _, _ = node()
+    keys = FollowerKeys.of(Keys("paper-line"), "follower1")
+    sess = FakeSession()
+    sess.world_up = False
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: run_follower(sess, n, keys, stop, LoopBounds(poll=0.02)))
+    th.start()
+    time.sleep(0.3)
+    assert sess.subs and not sess.tokens  # subscribed, but not announced while nobody listens
+    sess.world_up = True
+    deadline = time.monotonic() + 5.0
+    while not sess.tokens and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sess.tokens == [keys.alive]
+    stop.set()
+    th.join(5.0)
+    assert not th.is_alive()
 
 
 def test_follower_run_stops_on_request_and_on_idle() -> None:
