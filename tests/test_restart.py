@@ -234,3 +234,42 @@ def test_killed_world_is_restarted_and_the_robots_resume(tmp_path: Path) -> None
     last = {n: (*tr.poses[i, -2], 0.0, 0.0, "ok") for i, n in enumerate(tr.names)}
     for f in ("left", "right"):
         assert in_formation(sc, last, f)
+
+
+def test_resume_point_continues_the_physics_exactly(tmp_path: Path) -> None:
+    from omniform.deploy.resume import ResumeError, load_resume
+    from omniform.world_sim.trajectory import TrajectoryRow, TrajectoryWriter, read_trajectory
+    from omniform.world_sim.world import World
+
+    sc = load_scenario(REPO / "tests" / "data" / "short-two.toml")
+    rng = np.random.default_rng(7)
+    ref = World(sc)
+    path = tmp_path / "trajectory.csv"
+    with TrajectoryWriter(path, fsync=False) as w:
+        for _ in range(6):
+            req = {n: (float(rng.uniform(0, 0.4)), float(rng.uniform(-0.5, 0.5))) for n in sc.names}
+            rep = ref.tick(req)
+            rows = [
+                TrajectoryRow(n, *rep.poses[i], *rep.applied[i], cmd="ok")  # type: ignore[misc]
+                for i, n in enumerate(sc.names)
+            ]
+            w.write_tick(rep.tick, rep.t, rows)
+    point = load_resume(path, sc)
+    assert point.tick == 5 and point.next_tick == 6
+    fresh = World(sc)
+    assert point.restore(fresh) == 6
+    assert fresh.tick_index == ref.tick_index == 6
+    np.testing.assert_allclose(fresh.poses, ref.poses, atol=1e-5)  # the file has 6 decimals
+    out = tmp_path / "again.csv"
+    with TrajectoryWriter(out, fsync=False) as w2:
+        point.replay(w2)
+    assert read_trajectory(out).ticks.tolist() == list(range(6))
+    np.testing.assert_array_equal(read_trajectory(out).poses, read_trajectory(path).poses)
+    # not a partial run of this scenario: refused with the reason
+    other = load_scenario(REPO / "tests" / "data" / "short-line.toml")
+    with pytest.raises(ResumeError, match="cannot resume"):
+        load_resume(path, other)
+    with pytest.raises(ResumeError, match="already complete"):
+        load_resume(path, sc, max_ticks=5)
+    with pytest.raises(ResumeError):
+        load_resume(tmp_path / "missing.csv", sc)

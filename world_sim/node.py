@@ -645,7 +645,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="carry on the crashed run whose trajectory is in --out (from its last tick)",
+        help="carry on the crashed run whose trajectory is in --out (from its last tick; "
+        "with no trajectory there, start at tick 0)",
     )
     add_bus_arguments(parser)
 
@@ -686,7 +687,9 @@ def run_cli(args: argparse.Namespace) -> int:
 
     frames = make_frame_source(scenario)  # before the session: a bad setup fails early
     resume = None
-    if getattr(args, "resume", False):
+    if getattr(args, "resume", False) and not (Path(args.out) / TRAJECTORY_FILE).exists():
+        print(f"omniform world {keys.world}: nothing to resume, starting at tick 0", flush=True)
+    elif getattr(args, "resume", False):
         from omniform.deploy.resume import ResumeError, load_resume
 
         try:
