@@ -40,7 +40,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="S",
         help="follower: seconds to drive on the leader track's prediction when a frame has no "
-        "fresh estimate (default 0.5; 0 = stop on every such frame)",
+        "fresh estimate (default 0: stop on every such frame)",
     )
     parser.add_argument(
         "--perception",

@@ -63,8 +63,11 @@ __all__ = [
 
 log = logging.getLogger("omniform.follower")
 
-DEFAULT_COAST = 0.5
-"""Seconds the process serves frames without a fresh estimate from the track's prediction."""
+DEFAULT_COAST = 0.0
+"""Seconds the process serves frames without a fresh estimate from the track's prediction.
+0 (stop on every such frame): measured on paper-line, 0.5 s of coasting once carried a wrong
+feed-forward estimate (d jumping from 0.12 to 0.30 while the truth stayed 0.11) into a
+collision; the smoother approach it gives (team formation 3.3 s against 5.3 s) is not worth it."""
 
 PROCESS_PERCEPTION = {"lk_levels": "3"}
 """``PerceptionConfig`` overrides the follower process applies unless told otherwise (measured on

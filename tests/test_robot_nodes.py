@@ -264,8 +264,14 @@ def test_coasting_on_the_track_prediction_is_bounded_in_time() -> None:
     def scripted(t: float) -> FakeEstimate:
         return script[round(t / 0.05)]
 
-    n, _, ctl = node(scripted)
-    assert n.coast == pytest.approx(0.5)
+    made: dict[str, Any] = {}
+
+    def pf(cam: CameraModel, sc: Scenario, robot: RobotSpec) -> FakePerception:
+        made["perception"] = FakePerception(scripted)
+        return made["perception"]
+
+    ctl = FakeController()
+    n = FollowerNode(scenario(), "follower1", pf, lambda r, w: ctl, coast=0.5)
     pred = np.array([0.55, 0.05])
     for k in range(16):
         fresh = k == 0
