@@ -131,13 +131,14 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
             time.sleep(0.05)
         assert k_stop is not None, "the killed follower never stopped"
         assert k_back is not None, "the restarted follower never re-acquired its leader"
+        stop_wall = tail.seen_at[k_stop] - t_kill
         reacquire_wall = tail.seen_at[k_back] - t_kill
         reacquire_sim = tail.t[k_back] - tail.t[k_stop]
         rc = run.wait(150.0)
     tail.poll()  # the whole file now
     err = "\n".join(run.stderr)
-    print(f"restart figures: re-acquired {reacquire_wall:.2f} s wall after SIGKILL "
-          f"({reacquire_sim:.2f} s sim after it stopped)")  # fmt: skip
+    print(f"restart figures: stopped {stop_wall:.2f} s, re-acquired {reacquire_wall:.2f} s "
+          f"wall after SIGKILL ({reacquire_sim:.2f} s sim after it stopped)")  # fmt: skip
     assert "restarted right (attempt 1/2)" in err, run.output()
     assert rc == 0, run.output()
     # while it was gone the others carried on
