@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import sysconfig
 import venv
 from pathlib import Path
 
@@ -25,21 +26,24 @@ def test_wheel_installs_under_one_namespace(tmp_path: Path) -> None:
     wheels = list(wheel_dir.glob("omniform-*.whl"))
     assert len(wheels) == 1
     env_dir = tmp_path / "venv"
-    # system site packages give the dependencies without a download; the wheel itself is new
-    venv.EnvBuilder(with_pip=True, system_site_packages=True).create(env_dir)
+    venv.EnvBuilder(with_pip=True).create(env_dir)
     py = env_dir / "bin" / "python"
-    subprocess.run(
-        [str(py), "-m", "pip", "install", "-q", "--no-deps", str(wheels[0])],
-        check=True,
-        timeout=300,
-    )
     site = subprocess.run(
         [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
         check=True,
         capture_output=True,
         text=True,
     ).stdout.strip()
-    top = {p.name for p in Path(site).iterdir()}
+    # The dependencies come from this test's own environment (appended after the new venv's
+    # site-packages, without running its .pth files, so the editable install stays invisible):
+    # no download, and the wheel itself is the only omniform the new venv can import.
+    (Path(site) / "_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    subprocess.run(
+        [str(py), "-m", "pip", "install", "-q", "--no-deps", str(wheels[0])],
+        check=True,
+        timeout=300,
+    )
+    top = {p.name for p in Path(site).iterdir()} - {"_deps.pth"}
     assert "omniform" in top
     for name in FORBIDDEN_TOP:
         assert name not in top, f"{name} landed at the top of site-packages"
