@@ -48,7 +48,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="FIELD=VALUE",
         help="follower: override a PerceptionConfig field, e.g. reacquire=true (repeatable; "
-        "the process already sets lk_levels=3)",
+        "the process already sets lk_levels=3, reference_image=midrange)",
     )
     parser.add_argument("--verbose", "-v", action="store_true", help="log at INFO level")
     add_bus_arguments(parser)

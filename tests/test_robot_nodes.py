@@ -540,6 +540,12 @@ def test_perception_overrides_are_typed_and_checked() -> None:
     cfg = perception_config({"reacquire": "true", "window": "8", "gate_chi2": "12.5"})
     assert cfg.reacquire is True and cfg.window == 8 and cfg.gate_chi2 == pytest.approx(12.5)
     assert perception_config({}).reacquire is False
+    # the process defaults are always a valid config (fields perception lacks are skipped)
+    from omniform.robots.follower import PROCESS_PERCEPTION, process_perception_defaults
+
+    defaults = process_perception_defaults()
+    assert set(defaults) <= set(PROCESS_PERCEPTION)
+    perception_config(defaults)
     with pytest.raises(FollowerError, match="unknown field"):
         perception_config({"no_such_field": "1"})
     with pytest.raises(FollowerError, match="window"):
