@@ -22,7 +22,18 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO
 
-__all__ = ["Child", "Supervisor", "group_exists", "omniform_argv"]
+__all__ = ["SINGLE_THREAD_ENV", "Child", "Supervisor", "group_exists", "omniform_argv"]
+
+SINGLE_THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENCV_FOR_THREADS_NUM": "1",
+}
+"""Set in every child's environment unless already set: one process per robot is the unit of
+parallelism, and BLAS/OpenCV worker pools in each of six processes on a two-core machine only
+fight each other (measured on paper-line: world loop x1.98 -> x2.21 real time, follower
+frame -> command p99 48 -> 32 ms)."""
 
 
 def omniform_argv(*args: str) -> list[str]:
@@ -94,6 +105,8 @@ class Supervisor:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.env = dict(os.environ)
         self.env["PYTHONUNBUFFERED"] = "1"
+        for key, val in SINGLE_THREAD_ENV.items():
+            self.env.setdefault(key, val)
         if env:
             self.env.update(env)
         self.int_wait = int_wait

@@ -493,8 +493,10 @@ def serve(
 ) -> int:
     """Open a session from ``conf`` and run the follower ``name``; exit status.
     ``perception``: ``PerceptionConfig`` overrides as strings."""
+    import cv2
     import zenoh
 
+    cv2.setNumThreads(1)  # one process per robot is the parallelism (see deploy/supervisor.py)
     overrides = {**process_perception_defaults(), **(perception or {})}
     node = FollowerNode(scenario, name, configured_perception(overrides), coast=coast)
     w = scenario.world
