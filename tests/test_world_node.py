@@ -18,9 +18,16 @@ from scripted_robot import ScriptedRobot
 
 from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
 from omniform.deploy.scenario import Scenario, load_scenario
-from omniform.wire import decode_truth
+from omniform.wire import CmdVel, decode_camera_frame, decode_clock, decode_truth, encode
 from omniform.world_sim.features import FeatureWorld
-from omniform.world_sim.node import STATS_FILE, TRAJECTORY_FILE, WorldStats, camera_for, run
+from omniform.world_sim.node import (
+    STATS_FILE,
+    TRAJECTORY_FILE,
+    WorldStats,
+    camera_for,
+    resend_times,
+    run,
+)
 from omniform.world_sim.render import Renderer
 from omniform.world_sim.trajectory import Trajectory, read_trajectory
 
@@ -472,3 +479,156 @@ def test_bad_arguments_raise(sessions: tuple[Any, Any], tmp_path: Path) -> None:
         run(ws, sc, tmp_path, Keys("x"), max_ticks=-1)
     with pytest.raises(ValueError, match="watchdog"):
         run(ws, sc, tmp_path, Keys("x"), watchdog=0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# lost frames are re-sent; halted robots are not waited for
+
+
+class LossyRobot:
+    """A robot that loses the first copy of every tick (frame for a follower, clock for a
+    leader) -- as if the drop congestion control had dropped it -- and answers the next copy
+    with a constant command; any later copy of a tick it has answered is counted and ignored."""
+
+    def __init__(self, session: Any, keys: Keys, robot: str, role: str, v: float, om: float):
+        self.robot, self.v, self.om = robot, v, om
+        self.copies: dict[int, int] = {}  # tick -> copies received
+        self.answered = -1
+        self.duplicates = 0
+        self.lock = threading.Lock()
+        self.pub = session.declare_publisher(keys.cmd_vel(robot))
+        key = keys.camera(robot) if role == "follower" else keys.clock
+        self.sub = session.declare_subscriber(key, self._on)
+        self.token = session.liveliness().declare_token(keys.alive(robot))
+
+    def _on(self, sample: Any) -> None:
+        payload = bytes(sample.payload.to_bytes())
+        try:
+            f = decode_camera_frame(payload)
+            seq, t = f.seq, f.t
+        except ValueError:
+            c = decode_clock(payload)
+            if c.state != "running":
+                return
+            seq, t = c.tick, c.t
+        with self.lock:
+            self.copies[seq] = self.copies.get(seq, 0) + 1
+            if self.copies[seq] == 1:
+                return  # "lost"
+            if seq <= self.answered:
+                self.duplicates += 1
+                return
+            self.answered = seq
+        self.pub.put(encode(CmdVel(self.robot, seq, t, self.v, self.om)))
+
+    def close(self) -> None:
+        for e in (self.token, self.sub, self.pub):
+            e.undeclare()
+
+
+def test_resend_times_double_and_stay_within_the_timeout() -> None:
+    assert resend_times(0.05, 4, 2.0) == pytest.approx([0.05, 0.15, 0.35, 0.75])
+    assert resend_times(0.05, 10, 1.0) == pytest.approx([0.05, 0.15, 0.35, 0.75])
+    assert resend_times(0.0, 4, 2.0) == []
+    assert resend_times(0.05, 0, 2.0) == []
+
+
+def _lossy_run(rs: Any, ws: Any, sc: Scenario, out: Path, lossy: bool, **kw: Any) -> Any:
+    keys = Keys(sc.world.name)
+    if lossy:
+        bots: list[Any] = [
+            LossyRobot(rs, keys, "leader", "leader", 0.5, 0.4),
+            LossyRobot(rs, keys, "f1", "follower", 0.3, -0.2),
+        ]
+    else:
+        bots = [
+            ScriptedRobot(rs, keys, "leader", "leader", 0.5, 0.4),
+            ScriptedRobot(rs, keys, "f1", "follower", 0.3, -0.2),
+        ]
+    try:
+        t0 = time.monotonic()
+        stats = WorldThread(ws, sc, out, startup_timeout=10.0, **kw).join()
+        return stats, time.monotonic() - t0, bots
+    finally:
+        for b in bots:
+            b.close()
+
+
+def test_a_lost_frame_or_clock_is_resent_and_the_tick_completes_ok(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    timeout = 2.0
+    sc = load_scenario(
+        write_scenario(
+            tmp_path / "s.toml", unique("lossy"), duration=0.25, lockstep_timeout=timeout
+        )
+    )
+    K = sc.world.steps
+    clean, _, _ = _lossy_run(rs, ws, sc, tmp_path / "clean", lossy=False, resend_after=0.02)
+    stats, elapsed, bots = _lossy_run(rs, ws, sc, tmp_path / "lossy", lossy=True, resend_after=0.02)
+    # every tick's first copy was lost, yet no tick waited for the timeout
+    assert elapsed < timeout
+    assert stats.wall_time < timeout
+    tr = read_trajectory(tmp_path / "lossy" / TRAJECTORY_FILE)
+    assert (tr.sources[:, :K] == "ok").all()
+    for n in ("leader", "f1"):
+        assert stats.robots[n].missed == 0
+        assert K <= stats.robots[n].resent <= 4 * K
+    assert stats.frames_published == K  # one frame per tick for f1; re-sends counted apart
+    assert K <= stats.frames_resent <= 4 * K
+    assert K <= stats.clocks_resent <= 4 * K
+    assert all(b.answered == K - 1 for b in bots)
+    saved = json.loads((tmp_path / "lossy" / STATS_FILE).read_text())
+    assert saved["robots"]["f1"]["resent"] == stats.robots["f1"].resent
+    assert saved["frames_resent"] == stats.frames_resent
+    # the losses changed nothing: the same file as the run without any
+    assert clean.robots["f1"].ok == clean.robots["leader"].ok == K
+    a = (tmp_path / "clean" / TRAJECTORY_FILE).read_bytes()
+    b = (tmp_path / "lossy" / TRAJECTORY_FILE).read_bytes()
+    assert a == b
+
+
+def test_without_resending_a_lost_frame_costs_the_timeout(
+    sessions: tuple[Any, Any], tmp_path: Path
+) -> None:
+    ws, rs = sessions
+    timeout = 0.15
+    sc = scenario_in(tmp_path, duration=0.1, lockstep_timeout=timeout)
+    K = sc.world.steps
+    stats, elapsed, _ = _lossy_run(rs, ws, sc, tmp_path / "out", lossy=True, resend_after=0.0)
+    assert stats.frames_resent == stats.clocks_resent == 0
+    assert stats.robots["f1"].missed == stats.robots["leader"].missed == K
+    assert stats.wall_time >= K * timeout * 0.95
+    assert elapsed >= stats.wall_time
+
+
+def test_halted_robots_are_not_waited_for(sessions: tuple[Any, Any], tmp_path: Path) -> None:
+    ws, rs = sessions
+    timeout = 5.0
+    # f1 drives into the leader; f2 far off keeps answering and is still waited for
+    starts = [(0.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (-5.0, 5.0, 0.0)]
+    sc = scenario_in(tmp_path, duration=1.0, followers=2, starts=starts, lockstep_timeout=timeout)
+    keys = Keys(sc.world.name)
+    r, dt = sc.world.robot_radius, sc.world.dt
+    hit = math.floor((1.0 - 2 * r) / dt) + 1  # first tick at which the bodies overlap
+    K = sc.world.steps
+    # the colliding robots answer the ticks before the contact, then never again
+    leader = ScriptedRobot(rs, keys, "leader", "leader", 0.0, 0.0, stop_after=hit)
+    f1 = ScriptedRobot(rs, keys, "f1", "follower", 1.0, 0.0, stop_after=hit)
+    f2 = ScriptedRobot(rs, keys, "f2", "follower", 0.2, 0.0)
+    try:
+        t0 = time.monotonic()
+        stats = WorldThread(ws, sc, tmp_path / "out", startup_timeout=10.0).join()
+        elapsed = time.monotonic() - t0
+    finally:
+        for b in (leader, f1, f2):
+            b.close()
+    assert stats.collisions == [(hit, "leader", "f1")]
+    # neither the contact tick nor any later one waited for the halted pair
+    assert elapsed < timeout
+    assert stats.robots["leader"].missed == stats.robots["f1"].missed == 0
+    tr = read_trajectory(tmp_path / "out" / TRAJECTORY_FILE)
+    assert (tr.sources[:2, hit:K] == "halted").all()
+    assert (tr.sources[2, :K] == "ok").all()  # f2 was waited for at every tick
+    np.testing.assert_allclose(tr.pose("f2")[K], arc(starts[2], 0.2, 0.0, K * dt), atol=2e-6)

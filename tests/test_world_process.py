@@ -135,8 +135,10 @@ def test_lockstep_world_process_frames_kinematics_and_determinism(
         assert stats["ticks"] == K
         assert stats["exit_reason"] == "done"
         assert stats["frames_published"] == 2 * K
+        assert stats["resend_after"] == pytest.approx(0.05)  # min(0.05, 1.0 / 4)
         for r in drive:
             assert stats["robots"][r]["ok"] == K
+            assert stats["robots"][r]["missed"] == 0
     assert files[0] == files[1]
     tr = read_trajectory(tmp_path / "run0" / "trajectory.csv")
     for robot, (v, om) in drive.items():
@@ -280,6 +282,11 @@ def test_world_cli_rejects_bad_input(tmp_path: Path) -> None:
         p = g.spawn(omniform_cmd("world", str(bad), "--out", str(tmp_path)))
         assert p.wait(STARTUP) == 2
         assert any("xi" in line for line in p.stderr)
+        good = write_scenario(tmp_path / "good.toml", unique("cli"))
+        for flag, val in (("--resend-after", "-0.1"), ("--max-resends", "-1")):
+            p = g.spawn(omniform_cmd("world", str(good), "--out", str(tmp_path), flag, val))
+            assert p.wait(STARTUP) == 2
+            assert any(flag in line for line in p.stderr), p.output()
 
 
 def test_router_cli_rejects_bad_input_and_a_busy_port() -> None:

@@ -17,9 +17,16 @@ Clocks:
 
 * ``lockstep``: after publishing tick ``k`` the world waits (at most ``lockstep_timeout`` wall
   seconds) for a ``CmdVel(seq=k)`` from every *live* robot (one whose liveliness token
-  ``alive/<name>`` is present), then steps. A live robot that does not answer in time is stopped
-  for that tick (``missed``); a robot whose token disappears is stopped without waiting. Leaders
-  answer the clock, followers their frame. Deterministic: same scenario, same answers, same file.
+  ``alive/<name>`` is present) that is not halted, then steps. A live robot that does not answer
+  in time is stopped for that tick (``missed``); a robot whose token disappears is stopped
+  without waiting; a halted robot (halted before tick ``k``, or by a collision/exit at the poses
+  of tick ``k``, which :meth:`World.tick` finds before applying anything) is not waited for at
+  all. Leaders answer the clock, followers their frame. A frame can be lost (drop congestion
+  control), so a robot still silent ``resend_after`` s after the publication gets the same
+  bytes again (its frame, or the clock for a leader; same ``seq``, which robots discard once
+  answered), at gaps that double, at most ``max_resends`` times per tick, counted in
+  ``world_stats.json`` (``frames_resent``, ``clocks_resent``, ``robots.<name>.resent``).
+  Deterministic: same scenario, same answers, same file, whatever was lost and re-sent.
 * ``realtime``: the world steps on the wall clock (tick ``k`` at ``start + k dt``) with the latest
   command of each robot; a command older than the watchdog (``watchdog`` sim seconds, the
   scenario's by default) is a stop (``stale``). Its age is counted in sim time from the tick it
@@ -30,9 +37,14 @@ Clocks:
 
 Before tick 0 it waits (at most ``startup_timeout`` s) for every robot's liveliness token (and for
 each live follower's camera subscription to be matched), then starts anyway with whoever is
-there. After the last tick it writes the final poses (tick ``K``, nothing applied), publishes
-``Clock(state="done")``, writes ``DIR/world_stats.json`` and returns. SIGINT/SIGTERM end the run
-the same way at the next tick boundary (exit code 0).
+there. Robots declare their subscriptions before their token (and the token only once their
+command publisher matches the world's subscription), and declarations and token travel in order
+over the same link, so a token seen means the subscription is known; the matching check guards
+the rest, but it is satisfied by *any* subscriber of the key (a viewer's wildcard), so a frame
+that still misses its robot is covered by the re-send. After the last tick it writes the final
+poses (tick ``K``, nothing applied), publishes ``Clock(state="done")``, writes
+``DIR/world_stats.json`` and returns. SIGINT/SIGTERM end the run the same way at the next tick
+boundary (exit code 0).
 """
 
 from __future__ import annotations
@@ -67,7 +79,7 @@ from omniform.wire import (
     encode,
 )
 from omniform.world_sim.trajectory import TrajectoryRow, TrajectoryWriter
-from omniform.world_sim.world import TickReport, World
+from omniform.world_sim.world import TickReport, World, find_collisions, find_exits
 
 if TYPE_CHECKING:
     from omniform.deploy.resume import ResumePoint
@@ -76,9 +88,11 @@ __all__ = [
     "FrameSource",
     "RobotCounters",
     "WorldStats",
+    "await_tick",
     "configure",
     "main",
     "make_frame_source",
+    "resend_times",
     "run",
     "run_cli",
 ]
@@ -87,6 +101,16 @@ log = logging.getLogger("omniform.world")
 
 TRAJECTORY_FILE = "trajectory.csv"
 STATS_FILE = "world_stats.json"
+
+DEFAULT_RESEND_AFTER = 0.05
+"""Wall seconds after which a lockstep tick's frame (or clock) is re-sent to a robot that has not
+answered yet (capped at a quarter of the lockstep timeout). Frames travel with drop congestion
+control, so one can be lost (seen at tick 0 in 2 of ~10 paper-line runs, each costing the whole
+2 s timeout and a stopped tick). 50 ms is above the followers' p99 answer time on paper-line
+(29-32 ms, docs/benchmarks.md), so a merely busy follower rarely gets a duplicate."""
+
+DEFAULT_MAX_RESENDS = 4
+"""Re-sends per tick at most (at 1, 3, 7, 15 x ``resend_after``)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -178,6 +202,7 @@ class RobotCounters:
     malformed: int = 0
     late: int = 0
     limited: int = 0
+    resent: int = 0
 
 
 @dataclass
@@ -198,6 +223,10 @@ class WorldStats:
     missing_at_start: list[str] = field(default_factory=list)
     exit_reason: str = ""
     frames_published: int = 0
+    frames_resent: int = 0
+    clocks_resent: int = 0
+    resend_after: float = 0.0
+    max_resends: int = 0
     overruns: int = 0
     malformed_unknown_robot: int = 0
     robots: dict[str, RobotCounters] = field(default_factory=dict)
@@ -225,6 +254,8 @@ class Inbox:
         self.ever_alive: set[str] = set()
         self.waiting_tick = -1
         self.answers: dict[str, CmdVel] = {}
+        # the robots the current tick waits for (not halted); only their old answers are late
+        self.expected: set[str] = set(names)
         # realtime: each robot's newest command and the tick it counts from (its seq, but never
         # later than the world's tick when it arrived: a command cannot claim to be from the future)
         self.latest: dict[str, tuple[CmdVel, int]] = {}
@@ -266,7 +297,7 @@ class Inbox:
             if cmd.seq == self.waiting_tick:
                 self.answers[robot] = cmd
                 self.cond.notify_all()
-            elif cmd.seq < self.waiting_tick and self.lockstep:
+            elif cmd.seq < self.waiting_tick and self.lockstep and robot in self.expected:
                 self.late[robot] += 1
 
     def on_alive(self, key: str, put: bool) -> None:
@@ -279,10 +310,16 @@ class Inbox:
                 self.alive.discard(name)
             self.cond.notify_all()
 
-    def begin_tick(self, tick: int) -> None:
+    def begin_tick(self, tick: int, expected: set[str] | None = None) -> None:
         with self.cond:
             self.waiting_tick = tick
             self.answers = {}
+            self.expected = set(self.names) if expected is None else set(expected)
+
+    def pending(self, expect: set[str]) -> set[str]:
+        """The robots of ``expect`` that are alive and have not answered the current tick."""
+        with self.cond:
+            return (expect & self.alive) - set(self.answers)
 
     def lockstep_requests(self, tick: int) -> tuple[dict[str, tuple[float, float]], dict[str, str]]:
         """Commands and their sources for ``tick``: ``ok`` (answered), ``missed`` (a robot that
@@ -334,6 +371,42 @@ class Inbox:
                     break
                 self.cond.wait(min(left, 0.05))
             return {n: c for n, c in self.answers.items() if c.seq == tick}
+
+
+def resend_times(resend_after: float, max_resends: int, timeout: float) -> list[float]:
+    """Wall seconds after a tick's publication at which its pending frames/clock are re-sent:
+    ``resend_after * (2**j - 1)`` for ``j = 1 .. max_resends`` (the gaps double: a lost frame
+    costs about ``resend_after``, a merely slow robot few duplicates), only those before
+    ``timeout``. Empty when ``resend_after <= 0`` or ``max_resends <= 0``."""
+    if not (resend_after > 0.0 and max_resends > 0):
+        return []
+    times = [resend_after * (2**j - 1) for j in range(1, max_resends + 1)]
+    return [x for x in times if x < timeout]
+
+
+def await_tick(
+    inbox: Inbox,
+    tick: int,
+    expect: set[str],
+    timeout: float,
+    stop: threading.Event,
+    schedule: list[float],
+    resend: Callable[[set[str]], None],
+) -> int:
+    """Wait (at most ``timeout`` wall seconds in all) for ``tick``'s command of every live robot
+    of ``expect``; at each time of ``schedule`` (seconds after the start) call ``resend`` with
+    the robots still pending (alive, not answered). Returns the number of re-sends made."""
+    t0 = time.monotonic()
+    made = 0
+    for at in schedule:
+        inbox.wait_answers(tick, expect, max(0.0, t0 + at - time.monotonic()), stop)
+        pending = inbox.pending(expect)
+        if not pending or stop.is_set():
+            return made
+        resend(pending)
+        made += 1
+    inbox.wait_answers(tick, expect, max(0.0, t0 + timeout - time.monotonic()), stop)
+    return made
 
 
 # ----------------------------------------------------------------------------------------------
@@ -421,6 +494,8 @@ def run(
     fsync: bool = True,
     on_ready: Callable[[], None] | None = None,
     resume: ResumePoint | None = None,
+    resend_after: float | None = None,
+    max_resends: int = DEFAULT_MAX_RESENDS,
 ) -> WorldStats:
     """Run the world of ``scenario`` on an open zenoh ``session`` (see the module docstring).
 
@@ -439,6 +514,12 @@ def run(
         fsync: fsync the trajectory every tick (SIGKILL loses at most the last tick).
         on_ready: called once the startup wait is over, just before tick 0.
         resume: carry on after the last complete tick of a crashed run (``deploy/resume.py``).
+        resend_after: lockstep: wall seconds after which the pending tick's frame (follower) or
+            clock (leader) is re-sent to a live robot that has not answered (default
+            ``min(DEFAULT_RESEND_AFTER, lockstep_timeout / 4)``; 0 disables re-sending). The
+            gaps double, at most ``max_resends`` per tick; the tick still ends at
+            ``lockstep_timeout``.
+        max_resends: re-sends per tick at most (>= 0).
     """
     import zenoh
 
@@ -452,6 +533,10 @@ def run(
     wd = w.watchdog if watchdog is None else float(watchdog)
     if not (lock_to > 0 and wd > 0 and startup_timeout >= 0):
         raise ValueError("lockstep_timeout and watchdog must be > 0, startup_timeout >= 0")
+    resend_s = min(DEFAULT_RESEND_AFTER, lock_to / 4) if resend_after is None else resend_after
+    if not (math.isfinite(resend_s) and resend_s >= 0 and max_resends >= 0):
+        raise ValueError("resend_after and max_resends must be >= 0")
+    schedule = resend_times(resend_s, int(max_resends), lock_to)
     stop = stop if stop is not None else threading.Event()
     frame_of = frames if frames is not None else make_frame_source(scenario)
     out = Path(out_dir)
@@ -470,6 +555,8 @@ def run(
         max_ticks=n_ticks,
         robots={n: RobotCounters() for n in names},
         trajectory=str(out / TRAJECTORY_FILE),
+        resend_after=resend_s,
+        max_resends=int(max_resends),
     )
     inbox = Inbox(names, lockstep=clock == "lockstep")
 
@@ -531,12 +618,39 @@ def run(
         if on_ready is not None:
             on_ready()
 
+        # the pending tick's encoded clock and frames, kept for re-sending
+        sent: dict[int | None, bytes] = {}
+        leaders = {names[i] for i in range(world.n) if i not in cam_pubs}
+
         def publish_tick(k: int) -> None:
             t = k * w.dt
-            clock_pub.put(encode(Clock(tick=k, t=t, dt=w.dt, state="running")))
+            sent.clear()
+            sent[None] = encode(Clock(tick=k, t=t, dt=w.dt, state="running"))
+            clock_pub.put(sent[None])
             for i in followers:
-                cam_pubs[i].put(encode(frame_of(world.poses, i, k, t)))
+                sent[i] = encode(frame_of(world.poses, i, k, t))
+                cam_pubs[i].put(sent[i])
                 stats.frames_published += 1
+
+        def resend(pending: set[str]) -> None:
+            """Same tick, same bytes: robots discard a seq they have already answered."""
+            if pending & leaders:
+                clock_pub.put(sent[None])
+                stats.clocks_resent += 1
+            for n in sorted(pending):
+                i = world.index[n]
+                if i in cam_pubs:
+                    cam_pubs[i].put(sent[i])
+                    stats.frames_resent += 1
+                stats.robots[n].resent += 1
+
+        def waited_for() -> set[str]:
+            """Robots to wait for at this tick: not halted, and not about to be halted by a
+            contact at the current poses (``World.tick`` halts them before applying anything,
+            so their answer could not move them)."""
+            hit = {i for pair in find_collisions(world.poses, world.radius) for i in pair}
+            hit |= set(find_exits(world.poses, w.arena))
+            return {names[i] for i in range(world.n) if not world.halted[i] and i not in hit}
 
         writer = TrajectoryWriter(out / TRAJECTORY_FILE, fsync=fsync)
         if resume is not None:
@@ -546,11 +660,11 @@ def run(
         try:
             k = k_start
             while k < n_ticks and not stop.is_set():
-                inbox.begin_tick(k)
+                expect = waited_for()
+                inbox.begin_tick(k, expect)
                 publish_tick(k)
                 if clock == "lockstep":
-                    expect = {names[i] for i in range(world.n) if not world.halted[i]}
-                    inbox.wait_answers(k, expect, lock_to, stop)
+                    await_tick(inbox, k, expect, lock_to, stop, schedule, resend)
                     requested, sources = inbox.lockstep_requests(k)
                     for n in names:
                         if sources[n] == "missed" and n not in warned_missed:
@@ -560,7 +674,7 @@ def run(
                                 "(further misses are counted in %s)",
                                 k, n, lock_to, STATS_FILE,
                             )  # fmt: skip
-                    if stop.is_set() and len(requested) < len(names):
+                    if stop.is_set() and not expect <= set(requested):
                         break  # interrupted while waiting: do not record a half-answered tick
                 else:
                     requested, sources = inbox.realtime_requests(k, w.dt, wd)
@@ -634,6 +748,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--watchdog", type=float, default=None, help="command age limit (sim s, default scenario)"
     )
     parser.add_argument(
+        "--resend-after",
+        type=float,
+        default=None,
+        help="lockstep: re-send an unanswered tick's frame/clock after this many wall s, the "
+        f"gaps doubling (default min({DEFAULT_RESEND_AFTER}, lockstep timeout / 4); 0: never)",
+    )
+    parser.add_argument(
+        "--max-resends",
+        type=int,
+        default=DEFAULT_MAX_RESENDS,
+        help=f"lockstep: re-sends per tick at most (default {DEFAULT_MAX_RESENDS})",
+    )
+    parser.add_argument(
         "--encoding", choices=("mono8", "features"), default=None, help="frames (default scenario)"
     )
     parser.add_argument(
@@ -665,13 +792,16 @@ def run_cli(args: argparse.Namespace) -> int:
 
         scenario = replace(scenario, world=replace(scenario.world, encoding=args.encoding))
     clock = args.clock or scenario.world.clock
-    for name in ("startup_timeout", "lockstep_timeout", "watchdog"):
+    for name in ("startup_timeout", "lockstep_timeout", "watchdog", "resend_after"):
         val = getattr(args, name)
         if val is not None and not (math.isfinite(val) and val >= 0):
             print(f"omniform world: --{name.replace('_', '-')} must be >= 0", file=sys.stderr)
             return 2
     if args.max_ticks is not None and args.max_ticks < 0:
         print("omniform world: --max-ticks must be >= 0", file=sys.stderr)
+        return 2
+    if args.max_resends < 0:
+        print("omniform world: --max-resends must be >= 0", file=sys.stderr)
         return 2
     stop = threading.Event()
 
@@ -724,6 +854,8 @@ def run_cli(args: argparse.Namespace) -> int:
             fsync=not args.no_fsync,
             on_ready=ready,
             resume=resume,
+            resend_after=args.resend_after,
+            max_resends=args.max_resends,
         )
     finally:
         session.close()
@@ -732,7 +864,8 @@ def run_cli(args: argparse.Namespace) -> int:
     print(
         f"omniform world {keys.world}: {stats.exit_reason} after {stats.ticks} ticks in "
         f"{stats.wall_time:.2f} s ({stats.ticks_per_second:.1f} ticks/s), missed={missed} "
-        f"malformed={malformed} collisions={len(stats.collisions)} exits={len(stats.exits)}",
+        f"resent={stats.frames_resent + stats.clocks_resent} malformed={malformed} "
+        f"collisions={len(stats.collisions)} exits={len(stats.exits)}",
         flush=True,
     )
     return 0
