@@ -31,7 +31,15 @@ from omniform.perception.camera import project, radius_for_ground_distance
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["DENSITIES", "BodyModel", "LeaderTrack", "TrackError", "TrackParams", "TrackStep"]
+__all__ = [
+    "DENSITIES",
+    "BodyModel",
+    "LeaderTrack",
+    "Silhouette",
+    "TrackError",
+    "TrackParams",
+    "TrackStep",
+]
 
 DENSITIES = ("surface", "image")
 
@@ -75,6 +83,161 @@ def _body_samples(
         w = w * cos_inc / dist**2
     xy, _ = project(pts, xi)
     return xy, w
+
+
+def _silhouette_polar(
+    D: float, radius: float, height: float, mount: float, xi: float
+) -> tuple[FloatArray, FloatArray]:
+    """Image radii ``(N,)`` and azimuths ``(N,)`` (relative to the body's bearing) of points
+    densely covering the visible silhouette of a robot centred at ground distance ``D``: the
+    whole top disc (rim included) and the visible side wall up to its tangent lines
+    (``cos(az) = -radius / D``), bottom rim included."""
+    na, nr, nz = 181, 9, 9
+    aa = np.linspace(-math.pi, math.pi, na)
+    rr = np.linspace(0.0, radius, nr)
+    R_, A_ = np.meshgrid(rr, aa, indexing="ij")
+    top = np.stack(
+        [D + R_ * np.cos(A_), R_ * np.sin(A_), np.full_like(R_, -(mount - height))], -1
+    ).reshape(-1, 3)
+    c = -radius / max(D, 1e-9)
+    a_t = math.acos(max(-1.0, min(1.0, c)))  # tangent azimuth on the cylinder (> pi / 2)
+    az = np.linspace(a_t, 2.0 * math.pi - a_t, na)
+    zz = np.linspace(0.0, height, nz)
+    AZ, ZZ = np.meshgrid(az, zz, indexing="ij")
+    side = np.stack([D + radius * np.cos(AZ), radius * np.sin(AZ), -(mount - ZZ)], -1).reshape(
+        -1, 3
+    )
+    xy, _ = project(np.concatenate([top, side]), xi)
+    return np.hypot(xy[:, 0], xy[:, 1]), np.arctan2(xy[:, 1], xy[:, 0])
+
+
+@dataclass(frozen=True)
+class Silhouette:
+    """The exact image silhouette of one robot (an upright cylinder) against its ground distance,
+    in polar image coordinates about the body's bearing (the silhouette is symmetric about the
+    radial plane through the body centre).
+
+    Attributes:
+        distance: ``(K,)`` ground distances of the body centre (m), increasing.
+        r_reference: ``(K,)`` image radius of the reference point (body centre) there.
+        r_in: ``(K,)`` innermost image radius (the near point of the bottom rim).
+        r_out: ``(K,)`` outermost image radius (the far point of the top rim).
+        half_width: ``(K, B)`` largest azimuth offset (rad) of the silhouette in each of B
+            equal bins of the normalised radius ``(r - r_in) / (r_out - r_in)``; the widest is
+            ``asin(radius / D)`` whatever the height (a central camera's image angle is the
+            azimuth).
+    """
+
+    distance: FloatArray
+    r_reference: FloatArray
+    r_in: FloatArray
+    r_out: FloatArray
+    half_width: FloatArray
+
+    @classmethod
+    def build(
+        cls,
+        xi: float,
+        mount_height: float,
+        robot_radius: float,
+        robot_height: float,
+        *,
+        max_distance: float = 8.0,
+        n: int = 400,
+        bins: int = 24,
+    ) -> Silhouette:
+        """Tabulate ``n`` distances from just outside contact (two radii) to ``max_distance``
+        (geometric steps: 0.8 % at the defaults), keeping the part where the silhouette's
+        radii increase (beyond the horizon they saturate)."""
+        if not (0.0 < robot_height < mount_height and robot_radius > 0.0):
+            raise TrackError("need 0 < robot_height < mount_height and robot_radius > 0")
+        ref_depth = mount_height - robot_height / 2
+        Ds = np.geomspace(2.0 * robot_radius, max_distance, n)
+        r_in, r_out, hw = [], [], []
+        for D in Ds:
+            r, a = _silhouette_polar(float(D), robot_radius, robot_height, mount_height, xi)
+            lo, hi = float(r.min()), float(r.max())
+            u = (r - lo) / max(hi - lo, 1e-12)
+            b = np.minimum((u * bins).astype(np.int64), bins - 1)
+            w = np.zeros(bins)
+            np.maximum.at(w, b, np.abs(a))
+            # a bin's width is the larger of its edges: neighbours' maxima, so that a point
+            # inside the silhouette near a bin edge counts as inside
+            w = np.maximum(w, np.maximum(np.r_[w[1:], 0.0], np.r_[0.0, w[:-1]]))
+            r_in.append(lo)
+            r_out.append(hi)
+            hw.append(w)
+        ri, ro = np.array(r_in), np.array(r_out)
+        keep = np.cumprod(
+            np.concatenate([[True], (np.diff(ri) > 1e-9) & (np.diff(ro) > 1e-9)])
+        ).astype(bool)
+        rf = np.asarray(radius_for_ground_distance(Ds, xi, ref_depth))
+        return cls(Ds[keep], rf[keep], ri[keep], ro[keep], np.array(hw)[keep])
+
+    def inside(self, r: ArrayLike, da: ArrayLike, margin: ArrayLike) -> NDArray[np.bool_]:
+        """Whether image points at radii ``r (n,)`` and azimuth offsets ``da (n,)`` (rad) lie
+        inside the silhouette at each tabulated distance, with a ``margin (n,)`` (calibrated):
+        ``(n, K)``."""
+        rr = np.asarray(r, dtype=np.float64)[:, None]
+        aa = np.abs(np.asarray(da, dtype=np.float64))[:, None]
+        m = np.asarray(margin, dtype=np.float64)[:, None]
+        span = (self.r_out - self.r_in)[None, :]
+        u = (rr - self.r_in[None, :]) / span
+        bins = self.half_width.shape[1]
+        b = np.clip((u * bins).astype(np.int64), 0, bins - 1)
+        w = np.take_along_axis(
+            np.broadcast_to(self.half_width, (len(rr), *self.half_width.shape)),
+            b[..., None],
+            axis=2,
+        )[..., 0]
+        inr = (rr >= self.r_in[None, :] - m) & (rr <= self.r_out[None, :] + m)
+        ina = aa <= w + m / np.maximum(rr, 1e-9)
+        return np.asarray(inr & ina)
+
+    def fit(
+        self, r: ArrayLike, da: ArrayLike, margin: float, bound_quantile: int = 2
+    ) -> tuple[float, bool]:
+        """The ground distance of the *nearest* body that explains a group's points (radii
+        ``r (n,)``, azimuth offsets ``da (n,)`` from the group's bearing), and whether the group
+        looked like two bodies at one bearing (a robot right behind another).
+
+        Each point is inside the silhouette for an interval of distances ``[D_min, D_max]``.
+        One body: its distance is the smallest containing every point (``max D_min``; the
+        far rim of the top, well tracked against the ground, fixes it). Two bodies at one
+        bearing (the leader right behind the follower's own leader): no one distance contains
+        every point; the near body is bounded by its wide points (``D_max`` small: only a near
+        body is that wide) and its distance is the largest ``D_min`` not beyond that bound, the
+        points farther out are the far body's. ``bound_quantile`` points may violate the bound
+        (outliers). Returns ``(nan, False)`` if no point fits any tabulated distance."""
+        rr = np.asarray(r, dtype=np.float64)
+        inside = self.inside(rr, da, np.full(len(rr), margin))
+        anyin = inside.any(axis=1)
+        if not np.any(anyin):
+            return math.nan, False
+        inside = inside[anyin]
+        K = inside.shape[1]
+        kmin = np.argmax(inside, axis=1)
+        kmax = K - 1 - np.argmax(inside[:, ::-1], axis=1)
+        q = min(int(bound_quantile), len(kmax) - 1)
+        ub = int(np.sort(kmax)[q])
+        near = kmin <= ub
+        k = int(np.max(kmin[near])) if np.any(near) else ub
+        merged = bool(np.any(~near))
+        # sub-step: interpolate on the outer radius of the point that fixed k when it is the
+        # outer rim that binds (r_out increasing in D)
+        Dk = float(self.distance[k])
+        if k > 0:
+            sel = near & (kmin == k)
+            r_b = float(np.max(rr[anyin][sel])) - margin
+            lo, hi = self.r_out[k - 1], self.r_out[k]
+            if lo < r_b <= hi:
+                f = (r_b - lo) / (hi - lo)
+                Dk = float(self.distance[k - 1] + f * (self.distance[k] - self.distance[k - 1]))
+        return Dk, merged
+
+    def reference_radius(self, distance: float) -> float:
+        """Image radius of the reference point at ground distance ``distance``."""
+        return float(np.interp(distance, self.distance, self.r_reference))
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from omniform.perception.camera import (
     to_polar,
 )
 from omniform.perception.egomotion import EgoMotionError, estimate_ego_motion, feedforward_polar
-from omniform.perception.leader_track import BodyModel, LeaderTrack, TrackParams
+from omniform.perception.leader_track import BodyModel, LeaderTrack, Silhouette, TrackParams
 from omniform.perception.segmentation import (
     METHODS,
     SegmentationError,
@@ -113,7 +113,7 @@ class PerceptionConfig:
     min_track_distance_px: float = 7.0
     quality_level: float = 0.01
     lk_win: int = 11
-    lk_levels: int = 2
+    lk_levels: int = 3
     fb_threshold_px: float = 1.0
     pixel_noise: float = 0.5
     min_group_tracks: int = 3
@@ -125,11 +125,17 @@ class PerceptionConfig:
     self_mask_margin_px: float = 4.0
     velocity_frames: int = 4
     reference: str = "midrange"
-    reference_image: str = "outer"
+    reference_image: str = "silhouette"
     velocity_from: str = "tracks"
     reference_bias_px: float = 0.5
     image_bias_px: float = 4.0
     static_speed: float = 0.02
+    rigid_tolerance: float = 0.5
+    rigid_margin_px: float = 4.0
+    silhouette_margin_px: float = 1.5
+    dense_reach: float = 0.12
+    dense_shift_px: float = 4.0
+    dense_contrast: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -234,6 +240,8 @@ class FollowerPerception:
             border_px=cfg.lk_win / 2 + 2,
         )
         self._bodies: dict[str, BodyModel] = {}
+        self._sil: Silhouette | None = None
+        self._images: list[NDArray[np.uint8]] = []
         # the filter works in calibrated units: metres/second of relative motion map to image
         # velocity through G of (8) at the expected leader position (the start, else the
         # desired one), so the noise levels are given in m/s^2 and m/s and scaled here
@@ -296,6 +304,158 @@ class FollowerPerception:
             self._bodies[density] = body
         return self._bodies[density]
 
+    def silhouette(self) -> Silhouette:
+        """The exact silhouette table of one robot (built on first use)."""
+        if self._sil is None:
+            self._sil = Silhouette.build(
+                self.camera.xi,
+                self.camera.mount_height,
+                self.world.robot_radius,
+                self.world.robot_height,
+            )
+        return self._sil
+
+    def _rigid(self, P: FloatArray) -> FloatArray:
+        """A group's tracks ``(n, F, 2)`` without those whose displacement over the window
+        disagrees with the group's median displacement by more than
+        ``rigid_tolerance`` of its length plus ``rigid_margin_px``: KLT corners on a silhouette
+        edge are dragged along by the ground flowing past it (they join the group, being
+        explained by neither motion), and pull its extremes inwards. Unchanged if fewer than
+        3 tracks would remain."""
+        if len(P) < 4:
+            return P
+        disp = P[:, -1, :] - P[:, 0, :]
+        med = np.median(disp, axis=0)
+        tol = self.config.rigid_tolerance * float(np.linalg.norm(med))
+        tol += self.config.rigid_margin_px / self.camera.focal_px
+        keep = np.linalg.norm(disp - med, axis=1) <= tol
+        return P[keep] if int(keep.sum()) >= 3 else P
+
+    def _dense_radius(
+        self,
+        win: Any,
+        member: NDArray[np.bool_],
+        P: FloatArray,
+        ref: FloatArray,
+        u_f: FloatArray,
+    ) -> float | None:
+        """Reference-point radius of a group on rendered frames from the image itself: the
+        near rim of the body's bottom against the ground (the silhouette's innermost radius
+        ``r_in(D)``, the most distance-sensitive part of it and the nearest body's whatever is
+        behind it), found as the radius where the pixels along the group's bearing change from
+        moving like the ground (the previous frame warped by the ground motion (8) that ``u_f``
+        causes predicts them) to moving like the group (the previous frame shifted by the
+        group's median track displacement predicts them). ``None`` when the two motions differ
+        by too little over the window to tell them apart, or no clear edge is found."""
+        cfg = self.config
+        cam = self.camera
+        ims = self._images
+        F = win.n_frames
+        if len(ims) < 2 or F < 2 or len(P) < 3:
+            return None
+        sil = self.silhouette()
+        f = cam.focal_px
+        a0 = math.atan2(float(ref[1]), float(ref[0]))
+        r_ref = float(np.hypot(ref[0], ref[1]))
+        D0 = float(np.interp(r_ref, sil.r_reference, sil.distance))
+        hw = math.asin(min(1.0, self.world.robot_radius / max(D0, 1e-9)))
+        r_tr = np.hypot(P[:, -1, 0], P[:, -1, 1])
+        r_lo = max(float(r_tr.min()) - cfg.dense_reach, (self.r_in_px + 2.0) / f)
+        r_hi = float(r_tr.min()) + 0.25 * (float(r_tr.max()) - float(r_tr.min()))
+        if not r_hi > r_lo + 4.0 / f:
+            return None
+        rs = np.arange(r_lo, r_hi, 0.5 / f)
+        aa = a0 + np.linspace(-0.5 * hw, 0.5 * hw, 9)
+        X = rs[:, None] * np.cos(aa)[None, :]
+        Y = rs[:, None] * np.sin(aa)[None, :]
+        xy = np.stack([X.ravel(), Y.ravel()], axis=1)
+        Hg = interaction_matrix(xy, cam.xi, -cam.mount_height)
+        vg = np.einsum("nij,j->ni", Hg, np.asarray(u_f, dtype=np.float64))  # (N, 2) calib/s
+        if not np.all(np.isfinite(vg)):
+            return None
+        Pp = win.pixels[member]
+        best = None
+        for k in range(1, min(len(ims), F)):
+            tau = float(win.times[-1] - win.times[-1 - k])
+            dr = np.median(Pp[:, -1, :] - Pp[:, -1 - k, :], axis=0)  # group shift (px)
+            dg = vg * tau * f  # ground shift (px)
+            sep = float(np.median(np.linalg.norm(dg - dr[None, :], axis=1)))
+            best = (k, dr, dg, sep)
+            if sep >= cfg.dense_shift_px:
+                break
+        if best is None or best[3] < 0.5 * cfg.dense_shift_px:
+            return None
+        k, dr, dg, _ = best
+        cv2 = self._klt._cv2 if self._klt is not None else None
+        if cv2 is None:
+            return None
+        u = (xy[:, 0] * f + cam.cx).astype(np.float32)
+        v = (xy[:, 1] * f + cam.cy).astype(np.float32)
+        cur = ims[-1]
+        prev = ims[-1 - k]
+
+        def sample(img: NDArray[np.uint8], uu: FloatArray, vv: FloatArray) -> FloatArray:
+            out = cv2.remap(
+                img,
+                np.asarray(uu, np.float32).reshape(1, -1),
+                np.asarray(vv, np.float32).reshape(1, -1),
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+            return np.asarray(out, dtype=np.float64).reshape(-1)
+
+        # the edge is taken in the frame where no ground next to the rim is newly uncovered
+        # or about to be hidden: the ground next to the near rim moves away from the body
+        # (radially inwards relative to it) -> the older frame, predicted forwards; towards
+        # it -> the current frame, predicted backwards. The grid moves with the body, so the
+        # edge's index is the same in both.
+        er = np.stack([np.cos(aa), np.sin(aa)], axis=1)
+        rel = (dg - dr[None, :]).reshape(len(rs), len(aa), 2)
+        towards = float(np.median(np.einsum("rak,ak->ra", rel, er))) > 0.0
+        if towards:
+            i_b = sample(cur, u, v)
+            e_r = np.abs(i_b - sample(prev, u - dr[0], v - dr[1]))
+            e_g = np.abs(i_b - sample(prev, u - dg[:, 0], v - dg[:, 1]))
+        else:
+            ub, vb = u - dr[0], v - dr[1]
+            i_b = sample(prev, ub, vb)
+            e_r = np.abs(i_b - sample(cur, u, v))
+            e_g = np.abs(i_b - sample(cur, ub + dg[:, 0], vb + dg[:, 1]))
+        score = (e_g - e_r).reshape(len(rs), len(aa)).mean(axis=1)  # > 0: moves with the group
+        # step fit: ground inside, the body outside; the edge maximises the contrast
+        cs = np.concatenate([[0.0], np.cumsum(score)])
+        tot = cs[-1]
+        j = np.arange(2, len(rs) - 1)
+        if len(j) == 0:
+            return None
+        gain = (tot - cs[j]) - cs[j]  # sum outside - sum inside
+        jb = int(j[np.argmax(gain)])
+        inside_mean = cs[jb] / jb
+        outside_mean = (tot - cs[jb]) / (len(rs) - jb)
+        noise = float(np.std(score)) + 1e-9
+        if not (outside_mean - inside_mean > cfg.dense_contrast * noise and outside_mean > 0.0):
+            return None
+        r_edge = float(rs[jb]) - 0.25 / f
+        D = float(np.interp(r_edge, sil.r_in, sil.distance))
+        return sil.reference_radius(D)
+
+    def _silhouette_refs(self, body: BodyModel, P: FloatArray) -> FloatArray:
+        """Reference points ``(L, 2)`` of a group's tracks ``(n, L, 2)``: per frame, the bearing
+        from the points' angular extremes, the radius from the nearest body whose exact
+        silhouette explains the points (:meth:`Silhouette.fit`)."""
+        sil = self.silhouette()
+        mid = body.reference_midrange(np.transpose(P, (1, 0, 2)))  # (L, 2): bearing
+        margin = self.config.silhouette_margin_px / self.camera.focal_px
+        out = np.empty((P.shape[1], 2))
+        for j in range(P.shape[1]):
+            a0 = math.atan2(float(mid[j, 1]), float(mid[j, 0]))
+            r = np.hypot(P[:, j, 0], P[:, j, 1])
+            da = np.angle(np.exp(1j * (np.arctan2(P[:, j, 1], P[:, j, 0]) - a0)))
+            D, _ = sil.fit(r, da, margin)
+            rr = sil.reference_radius(D) if math.isfinite(D) else float(np.hypot(*mid[j]))
+            out[j] = (rr * math.cos(a0), rr * math.sin(a0))
+        return out
+
     def initial_position(self) -> FloatArray | None:
         """Calibrated image of the leader's reference point at the scenario's start poses."""
         if self.leader_start is None:
@@ -308,6 +468,7 @@ class FollowerPerception:
 
     def reset(self) -> None:
         self.history.clear()
+        self._images.clear()
         if self._klt is not None:
             self._klt.reset()
         self.track = None
@@ -335,6 +496,9 @@ class FollowerPerception:
             ids, uv = self._klt.track(image)
         except TrackingError as exc:
             raise PerceptionError(str(exc)) from exc
+        self._images.append(np.asarray(image))
+        if len(self._images) > cfg.window + 1:
+            del self._images[0]
         return self._process(ids, uv, t, "image", time.perf_counter() - t0)
 
     def process_features(
@@ -447,9 +611,18 @@ class FollowerPerception:
             # corners, which the midrange needs
             mc = m & core
             Pg = win.positions[mc] if int(mc.sum()) >= 3 else win.positions[m]  # (cnt', F, 2)
-            c = Pg[:, -1, :].mean(axis=0)
             mode = cfg.reference if density == "surface" else cfg.reference_image
-            if mode == "midrange":
+            if mode == "silhouette":
+                Pg = self._rigid(Pg)
+            c = Pg[:, -1, :].mean(axis=0)
+            if mode == "silhouette":
+                refs = body.reference_midrange(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))
+                if density == "image":
+                    r_dense = self._dense_radius(win, m, Pg, refs[-1], u_mean)
+                    r_last = float(np.hypot(refs[-1, 0], refs[-1, 1]))
+                    if r_dense is not None and r_last > 0.0:
+                        refs = refs * (r_dense / r_last)
+            elif mode == "midrange":
                 refs = body.reference_midrange(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))
             elif mode == "outer":
                 refs = body.reference_outer(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))

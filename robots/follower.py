@@ -69,18 +69,11 @@ DEFAULT_COAST = 0.0
 feed-forward estimate (d jumping from 0.12 to 0.30 while the truth stayed 0.11) into a
 collision; the smoother approach it gives (team formation 3.3 s against 5.3 s) is not worth it."""
 
-PROCESS_PERCEPTION = {"lk_levels": "3", "reference_image": "midrange"}
+PROCESS_PERCEPTION: dict[str, str] = {}
 """``PerceptionConfig`` overrides the follower process applies unless told otherwise (fields the
-config does not have are skipped), measured with ``omniform run``:
-
-* ``lk_levels = 3``: with 2 pyramid levels KLT follows at most ~22 px per frame, and follower2's
-  opening turn in paper-line at omega_max = 3 rad/s moves its leader's image by ~30 px per
-  frame: it lost 87 % of its tracks in 4 frames and its leader for good at t = 1.2 s. With 3
-  levels it holds its leader for the whole run (1 ms more per frame).
-* ``reference_image = "midrange"``: with ``"outer"`` (the far rim of the top) the leader's
-  radius came out 0.027 low on tests/data/short-line.toml (+14 % distance; midrange: 0.006),
-  and in paper-line follower2's track slid from follower1 onto the leader right behind it at
-  the same bearing, and it drove into follower1 (t = 10.25 s)."""
+config does not have are skipped). Empty: the values measured with ``omniform run`` are the
+``PerceptionConfig`` defaults (``lk_levels = 3``, ``reference_image = "silhouette"``,
+``reacquire = False``; see ``docs/paper-reproduction.md``)."""
 
 
 class FollowerError(ValueError):
