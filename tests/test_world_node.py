@@ -579,6 +579,10 @@ def test_a_lost_frame_or_clock_is_resent_and_the_tick_completes_ok(
     assert K <= stats.frames_resent <= 4 * K
     assert K <= stats.clocks_resent <= 4 * K
     assert all(b.answered == K - 1 for b in bots)
+    # every tick of f1 was re-sent, no sooner than resend_after after its publication
+    log = [(tick, after) for tick, n, after in stats.resend_log if n == "f1"]
+    assert {tick for tick, _ in log} == set(range(K))
+    assert all(after >= 0.02 for _, after in log)
     saved = json.loads((tmp_path / "lossy" / STATS_FILE).read_text())
     assert saved["robots"]["f1"]["resent"] == stats.robots["f1"].resent
     assert saved["frames_resent"] == stats.frames_resent

@@ -112,6 +112,9 @@ control, so one can be lost (seen at tick 0 in 2 of ~10 paper-line runs, each co
 DEFAULT_MAX_RESENDS = 4
 """Re-sends per tick at most (at 1, 3, 7, 15 x ``resend_after``)."""
 
+RESEND_LOG_MAX = 200
+"""Re-sends listed one by one in ``world_stats.json`` (all are counted)."""
+
 
 # ----------------------------------------------------------------------------------------------
 # camera frames
@@ -207,7 +210,8 @@ class RobotCounters:
 
 @dataclass
 class WorldStats:
-    """What ``DIR/world_stats.json`` holds."""
+    """What ``DIR/world_stats.json`` holds (``resend_log``: the first
+    :data:`RESEND_LOG_MAX` re-sends as ``(tick, robot, wall s after the tick's publication)``)."""
 
     scenario: str = ""
     clock: str = "lockstep"
@@ -227,6 +231,7 @@ class WorldStats:
     clocks_resent: int = 0
     resend_after: float = 0.0
     max_resends: int = 0
+    resend_log: list[tuple[int, str, float]] = field(default_factory=list)
     overruns: int = 0
     malformed_unknown_robot: int = 0
     robots: dict[str, RobotCounters] = field(default_factory=dict)
@@ -621,16 +626,18 @@ def run(
         # the pending tick's encoded clock and frames, kept for re-sending
         sent: dict[int | None, bytes] = {}
         leaders = {names[i] for i in range(world.n) if i not in cam_pubs}
+        published_at = [0, 0.0]  # tick, monotonic time of its publication
 
         def publish_tick(k: int) -> None:
             t = k * w.dt
             sent.clear()
             sent[None] = encode(Clock(tick=k, t=t, dt=w.dt, state="running"))
             clock_pub.put(sent[None])
-            for i in followers:
+            for i in followers:  # each frame goes out as soon as it is rendered
                 sent[i] = encode(frame_of(world.poses, i, k, t))
                 cam_pubs[i].put(sent[i])
                 stats.frames_published += 1
+            published_at[:] = [k, time.monotonic()]  # re-send delays count from here
 
         def resend(pending: set[str]) -> None:
             """Same tick, same bytes: robots discard a seq they have already answered."""
@@ -643,6 +650,9 @@ def run(
                     cam_pubs[i].put(sent[i])
                     stats.frames_resent += 1
                 stats.robots[n].resent += 1
+                if len(stats.resend_log) < RESEND_LOG_MAX:
+                    after = round(time.monotonic() - published_at[1], 4)
+                    stats.resend_log.append((int(published_at[0]), n, after))
 
         def waited_for() -> set[str]:
             """Robots to wait for at this tick: not halted, and not about to be halted by a
