@@ -27,13 +27,15 @@ from omniform.deploy.scenario import RobotSpec, Scenario, WorldSpec
 from omniform.perception.camera import (
     CameraModel,
     feedforward_matrix,
+    ground_distance_for_radius,
     interaction_matrix,
     polar_to_cartesian,
     project,
+    radius_for_ground_distance,
     to_polar,
 )
 from omniform.perception.egomotion import EgoMotionError, estimate_ego_motion, feedforward_polar
-from omniform.perception.leader_track import BodyModel, LeaderTrack, Silhouette, TrackParams
+from omniform.perception.leader_track import BodyModel, LeaderTrack, TrackParams
 from omniform.perception.segmentation import (
     METHODS,
     SegmentationError,
@@ -132,7 +134,6 @@ class PerceptionConfig:
     static_speed: float = 0.02
     rigid_tolerance: float = 0.5
     rigid_margin_px: float = 4.0
-    silhouette_margin_px: float = 1.5
     dense_reach: float = 0.12
     dense_shift_px: float = 4.0
     dense_contrast: float = 1.0
@@ -240,7 +241,6 @@ class FollowerPerception:
             border_px=cfg.lk_win / 2 + 2,
         )
         self._bodies: dict[str, BodyModel] = {}
-        self._sil: Silhouette | None = None
         self._images: list[NDArray[np.uint8]] = []
         # the filter works in calibrated units: metres/second of relative motion map to image
         # velocity through G of (8) at the expected leader position (the start, else the
@@ -304,17 +304,6 @@ class FollowerPerception:
             self._bodies[density] = body
         return self._bodies[density]
 
-    def silhouette(self) -> Silhouette:
-        """The exact silhouette table of one robot (built on first use)."""
-        if self._sil is None:
-            self._sil = Silhouette.build(
-                self.camera.xi,
-                self.camera.mount_height,
-                self.world.robot_radius,
-                self.world.robot_height,
-            )
-        return self._sil
-
     def _rigid(self, P: FloatArray) -> FloatArray:
         """A group's tracks ``(n, F, 2)`` without those whose displacement over the window
         disagrees with the group's median displacement by more than
@@ -353,19 +342,21 @@ class FollowerPerception:
         F = win.n_frames
         if len(ims) < 2 or F < 2 or len(P) < 3:
             return None
-        sil = self.silhouette()
         f = cam.focal_px
+        R_body = self.world.robot_radius
         a0 = math.atan2(float(ref[1]), float(ref[0]))
         r_ref = float(np.hypot(ref[0], ref[1]))
-        D0 = float(np.interp(r_ref, sil.r_reference, sil.distance))
-        hw = math.asin(min(1.0, self.world.robot_radius / max(D0, 1e-9)))
+        D0 = float(ground_distance_for_radius(r_ref, cam.xi, self.ref_depth))
+        if not math.isfinite(D0):
+            return None
+        hw = math.asin(min(1.0, R_body / max(D0, R_body)))
         r_tr = np.hypot(P[:, -1, 0], P[:, -1, 1])
         r_lo = max(float(r_tr.min()) - cfg.dense_reach, (self.r_in_px + 2.0) / f)
         r_hi = float(r_tr.min()) + 0.25 * (float(r_tr.max()) - float(r_tr.min()))
         if not r_hi > r_lo + 4.0 / f:
             return None
         rs = np.arange(r_lo, r_hi, 0.5 / f)
-        aa = a0 + np.linspace(-0.5 * hw, 0.5 * hw, 9)
+        aa = a0 + np.linspace(-0.5 * hw, 0.5 * hw, 5)
         X = rs[:, None] * np.cos(aa)[None, :]
         Y = rs[:, None] * np.sin(aa)[None, :]
         xy = np.stack([X.ravel(), Y.ravel()], axis=1)
@@ -435,26 +426,23 @@ class FollowerPerception:
         noise = float(np.std(score)) + 1e-9
         if not (outside_mean - inside_mean > cfg.dense_contrast * noise and outside_mean > 0.0):
             return None
+        # the innermost point of the silhouette is the near point of the bottom rim: ground
+        # distance D - R at depth mount_height
         r_edge = float(rs[jb]) - 0.25 / f
-        D = float(np.interp(r_edge, sil.r_in, sil.distance))
-        return sil.reference_radius(D)
+        D = float(ground_distance_for_radius(r_edge, cam.xi, cam.mount_height)) + R_body
+        if not math.isfinite(D):
+            return None
+        return float(radius_for_ground_distance(D, cam.xi, self.ref_depth))
 
-    def _silhouette_refs(self, body: BodyModel, P: FloatArray) -> FloatArray:
-        """Reference points ``(L, 2)`` of a group's tracks ``(n, L, 2)``: per frame, the bearing
-        from the points' angular extremes, the radius from the nearest body whose exact
-        silhouette explains the points (:meth:`Silhouette.fit`)."""
-        sil = self.silhouette()
-        mid = body.reference_midrange(np.transpose(P, (1, 0, 2)))  # (L, 2): bearing
-        margin = self.config.silhouette_margin_px / self.camera.focal_px
-        out = np.empty((P.shape[1], 2))
-        for j in range(P.shape[1]):
-            a0 = math.atan2(float(mid[j, 1]), float(mid[j, 0]))
-            r = np.hypot(P[:, j, 0], P[:, j, 1])
-            da = np.angle(np.exp(1j * (np.arctan2(P[:, j, 1], P[:, j, 0]) - a0)))
-            D, _ = sil.fit(r, da, margin)
-            rr = sil.reference_radius(D) if math.isfinite(D) else float(np.hypot(*mid[j]))
-            out[j] = (rr * math.cos(a0), rr * math.sin(a0))
-        return out
+    def _near_track(self, ref: FloatArray, body: BodyModel) -> bool:
+        """Whether a group's reference point ``(2,)`` is within two robot image sizes of the
+        leader track's position (the dense radius is only worth its time for candidates the
+        gate may take; every group qualifies before the track starts)."""
+        if self.track is None:
+            return True
+        xy = self.track.xy
+        reach = 2.0 * float(body.extent_at(np.hypot(xy[0], xy[1])))
+        return bool(np.hypot(*(np.asarray(ref) - xy)) <= reach)
 
     def initial_position(self) -> FloatArray | None:
         """Calibrated image of the leader's reference point at the scenario's start poses."""
@@ -617,7 +605,7 @@ class FollowerPerception:
             c = Pg[:, -1, :].mean(axis=0)
             if mode == "silhouette":
                 refs = body.reference_midrange(np.transpose(Pg[:, F - L :, :], (1, 0, 2)))
-                if density == "image":
+                if density == "image" and self._near_track(refs[-1], body):
                     r_dense = self._dense_radius(win, m, Pg, refs[-1], u_mean)
                     r_last = float(np.hypot(refs[-1, 0], refs[-1, 1]))
                     if r_dense is not None and r_last > 0.0:
@@ -652,7 +640,13 @@ class FollowerPerception:
             inset = float(body.extent_at(np.hypot(ref[0], ref[1]))) / (cnt + 1)
             bias_px = cfg.reference_bias_px if density == "surface" else cfg.image_bias_px
             var_p = sigma**2 + inset**2 + (bias_px / cam.focal_px) ** 2
-            var_d = 2.0 * sigma**2 / max(stt, 1e-12) + (0.1 * float(np.linalg.norm(d))) ** 2
+            # the allowance proportional to |d| scales with the track's d, not the measured one:
+            # a measurement must not widen its own gate (a d that grows with the follower's own
+            # speed once ran away: 0.12 -> 0.61 while the truth stayed 0.11)
+            d_scale = float(np.linalg.norm(d))
+            if self.track is not None and not self.track.lost:
+                d_scale = min(d_scale, float(np.linalg.norm(self.track.d)))
+            var_d = 2.0 * sigma**2 / max(stt, 1e-12) + (0.1 * d_scale) ** 2
             var_d += (0.02 * float(np.linalg.norm(Hl @ u_mean))) ** 2
             z_list.append(np.concatenate([ref, d]))
             r_list.append(np.diag([var_p, var_p, var_d, var_d]))
