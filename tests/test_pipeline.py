@@ -279,3 +279,49 @@ def test_from_scenario_and_bad_input() -> None:
         FollowerPerception(
             perc.camera, sc.world, sc.robot("follower1"), PerceptionConfig(method="x")
         )
+
+
+def _radial_errors(poses0: np.ndarray, u: np.ndarray, viewer: int, target: int, frames: int):
+    """Rendered frames (xi = 1), everyone driving with ``u``: per-frame error of the estimated
+    radius of ``target``'s reference point (calibrated) and the estimates."""
+    xi = 1.0
+    cam, perc = _perception(xi, poses0, viewer, target, 0.3)
+    rnd = Renderer(cam, WORLD.robot_radius, WORLD.robot_height, seed=5)
+    poses = poses0.copy()
+    dr, ests = [], []
+    for k in range(frames):
+        est = perc.process_image(rnd.render(poses, viewer)[0], k * DT)
+        xy, _ = _truth(poses, u, viewer, target, xi)
+        dr.append(float(np.hypot(*est.xy) - np.hypot(*xy)))
+        ests.append(est)
+        poses = np.array([step(poses[i], u[i], DT) for i in range(len(poses))])
+    return np.array(dr), ests
+
+
+# 3 % of the distance at r_d = 1/sqrt 2 (D_d = 0.99 m, dr/dD = 0.238 per metre): 0.007
+RADIUS_BOUND = 0.007
+
+
+def test_rendered_line_leader_ahead_radius() -> None:
+    """Leader 0.99 m straight ahead, both at 0.5 m/s (paper-line's straight phases): the ground
+    flows past the leader's silhouette; the estimated radius of its reference point is within
+    3 % of the distance (median |error|; the sparse midrange of the tracks was 0.020 low)."""
+    poses = np.array([[0.99, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    u = np.array([[0.5, 0.0], [0.5, 0.0]])
+    dr, ests = _radial_errors(poses, u, 1, 0, 40)
+    assert sum(e.ok for e in ests[15:]) >= 0.9 * len(ests[15:])
+    assert abs(float(np.median(dr[15:]))) < RADIUS_BOUND
+
+
+def test_rendered_line_inner_robot_radius() -> None:
+    """paper-line's line seen by Follower2: its leader (Follower1) 0.99 m ahead and the leader
+    right behind it at the same bearing, all at 0.5 m/s: in the image the two bodies overlap
+    radially and move alike (one group of tracks, whose outer part is the far robot's). The
+    estimate is the inner robot's radius within 3 % of the distance (the group's midrange was
+    ~0.035 high)."""
+    poses = np.array([[1.98, 0.0, 0.0], [0.99, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    u = np.array([[0.5, 0.0], [0.5, 0.0], [0.5, 0.0]])
+    dr, ests = _radial_errors(poses, u, 2, 1, 40)
+    assert sum(e.ok for e in ests[15:]) >= 0.9 * len(ests[15:])
+    assert abs(float(np.median(dr[15:]))) < RADIUS_BOUND
+    assert float(np.max(np.abs(dr[15:]))) < 3 * RADIUS_BOUND
