@@ -107,7 +107,9 @@ DEFAULT_RESEND_AFTER = 0.05
 answered yet (capped at a quarter of the lockstep timeout). Frames travel with drop congestion
 control, so one can be lost (seen at tick 0 in 2 of ~10 paper-line runs, each costing the whole
 2 s timeout and a stopped tick). 50 ms is above the followers' p99 answer time on paper-line
-(29-32 ms, docs/benchmarks.md), so a merely busy follower rarely gets a duplicate."""
+(29-32 ms, docs/benchmarks.md); on a loaded 2-core machine a full paper-line run re-sent 94
+times in 2000 ticks (duplicates of slow answers, discarded: the trajectory was byte-identical
+to the run without re-sending, docs/wire.md)."""
 
 DEFAULT_MAX_RESENDS = 4
 """Re-sends per tick at most (at 1, 3, 7, 15 x ``resend_after``)."""
