@@ -79,7 +79,9 @@ class PerceptionConfig:
         max_tracks: KLT tracks kept (re-detection tops up to this number).
         min_track_distance_px: minimum distance between detected corners.
         quality_level: goodFeaturesToTrack quality level.
-        lk_win: Lucas-Kanade window size (px); lk_levels: pyramid levels.
+        lk_win: Lucas-Kanade window size (px); lk_levels: pyramid levels (3: a follower
+            turning at omega_max = 3 rad/s moves its leader's image ~30 px per frame, more than
+            2 levels of an 11-px window follow).
         fb_threshold_px: forward-backward error above which a track is dropped.
         pixel_noise: expected tracking noise (px, 1 sigma), sets residual thresholds and R.
         min_group_tracks: smallest group of moving tracks that counts as an object.
@@ -95,8 +97,13 @@ class PerceptionConfig:
         reference: how a group's reference point is found on features frames, ``"midrange"``
             (silhouette extremes, density-free), ``"outer"`` (the outermost extreme alone) or
             ``"centroid"`` (centroid through the density table).
-        reference_image: the same for rendered frames (default ``"outer"``: the bottom rim of a
-            robot against the ground rarely yields KLT corners, the far rim of its top does).
+        reference_image: the same for rendered frames: ``"silhouette"`` (default): the bearing
+            from the angular extremes of the group's rigidly moving tracks, the radius from the
+            near point of the body's bottom rim found densely in the image (see
+            :meth:`FollowerPerception._dense_radius`; the group's midrange where that finds no
+            edge), or ``"midrange"`` / ``"outer"`` / ``"centroid"`` from the tracks alone (KLT
+            corners sit on a robot's texture, 3 px inside its outer rim and 12-16 px outside
+            its bottom rim: a radial bias of 0.02-0.03, 10-15 % of distance, at 1 m).
         velocity_from: the reference point's image velocity from the median of the group's
             track velocities mapped through the body model (``"tracks"``) or from the slope of
             the per-frame reference points (``"reference"``, noisier).
@@ -107,6 +114,15 @@ class PerceptionConfig:
             wanders by a few pixels as tracks come and go.
         static_speed: below this |v_f| (m/s) and |omega_f| (rad/s), with no moving group in the
             image, the scene is static: the leader track holds (a standing leader is not lost).
+        rigid_tolerance, rigid_margin_px: (``"silhouette"``) a group's tracks whose displacement
+            over the window differs from the group's median one by more than this fraction of
+            it plus this margin are dropped (corners on the silhouette dragged by the ground).
+        dense_reach: (``"silhouette"``) how far inside the group's innermost track the near
+            rim is searched (calibrated).
+        dense_shift_px: the earlier frame used is the nearest in which the group's and the
+            ground's motions differ by this much (px); below half of it, no dense radius.
+        dense_contrast: the step in the pixels' motion evidence must exceed this many standard
+            deviations of it for the edge to count.
     """
 
     window: int = 10
@@ -385,7 +401,7 @@ class FollowerPerception:
         cur = ims[-1]
         prev = ims[-1 - k]
 
-        def sample(img: NDArray[np.uint8], uu: FloatArray, vv: FloatArray) -> FloatArray:
+        def sample(img: NDArray[np.uint8], uu: NDArray[Any], vv: NDArray[Any]) -> FloatArray:
             out = cv2.remap(
                 img,
                 np.asarray(uu, np.float32).reshape(1, -1),
