@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from scripted_robot import ScriptedRobot
 
 from omniform.bus import BusOptions, Keys, free_tcp_port, make_config
@@ -531,6 +533,24 @@ def test_resend_times_double_and_stay_within_the_timeout() -> None:
     assert resend_times(0.05, 10, 1.0) == pytest.approx([0.05, 0.15, 0.35, 0.75])
     assert resend_times(0.0, 4, 2.0) == []
     assert resend_times(0.05, 0, 2.0) == []
+
+
+@given(
+    after=st.floats(1e-3, 1.0),
+    count=st.integers(0, 12),
+    timeout=st.floats(1e-3, 10.0),
+)
+def test_resend_times_are_bounded_increasing_and_doubling(
+    after: float, count: int, timeout: float
+) -> None:
+    times = resend_times(after, count, timeout)
+    assert len(times) <= count
+    assert all(0 < x < timeout for x in times)
+    gaps = np.diff([0.0, *times])
+    np.testing.assert_allclose(gaps, after * 2.0 ** np.arange(len(times)), rtol=1e-9)
+    # every scheduled re-send that fits is there: the next one would be past the timeout
+    if len(times) < count:
+        assert after * (2 ** (len(times) + 1) - 1) >= timeout
 
 
 def _lossy_run(rs: Any, ws: Any, sc: Scenario, out: Path, lossy: bool, **kw: Any) -> Any:
