@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from omniform.deploy.scenario import Scenario
 from omniform.world_sim.trajectory import (
@@ -76,22 +75,12 @@ class ResumePoint:
         tr = self.trajectory
         for k in range(self.last + 1):
             rows = [
-                _row(n, tr.poses[i, k], tr.commands[i, k], str(tr.sources[i, k]))
+                TrajectoryRow.from_arrays(
+                    n, tr.poses[i, k], tr.commands[i, k], str(tr.sources[i, k])
+                )
                 for i, n in enumerate(tr.names)
             ]
             writer.write_tick(int(tr.ticks[k]), float(tr.t[k]), rows)
-
-
-def _row(name: str, pose: NDArray[np.float64], u: NDArray[np.float64], src: str) -> TrajectoryRow:
-    return TrajectoryRow(
-        robot=name,
-        x=float(pose[0]),
-        y=float(pose[1]),
-        theta=float(pose[2]),
-        v=float(u[0]),
-        omega=float(u[1]),
-        cmd=src,
-    )
 
 
 def load_resume(path: str | Path, scenario: Scenario, max_ticks: int | None = None) -> ResumePoint:

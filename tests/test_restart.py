@@ -251,7 +251,7 @@ def test_resume_point_continues_the_physics_exactly(tmp_path: Path) -> None:
             req = {n: (float(rng.uniform(0, 0.4)), float(rng.uniform(-0.5, 0.5))) for n in sc.names}
             rep = ref.tick(req)
             rows = [
-                TrajectoryRow(n, *rep.poses[i], *rep.applied[i], cmd="ok")  # type: ignore[misc]
+                TrajectoryRow.from_arrays(n, rep.poses[i], rep.applied[i])
                 for i, n in enumerate(sc.names)
             ]
             w.write_tick(rep.tick, rep.t, rows)

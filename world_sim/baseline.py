@@ -165,14 +165,8 @@ def run_baseline(
                 k,
                 t,
                 [
-                    TrajectoryRow(
-                        robot=name,
-                        x=float(world.poses[i, 0]),
-                        y=float(world.poses[i, 1]),
-                        theta=float(world.poses[i, 2]),
-                        v=float(applied[i, 0]),
-                        omega=float(applied[i, 1]),
-                        cmd="halted" if world.halted[i] else "ok",
+                    TrajectoryRow.from_arrays(
+                        name, world.poses[i], applied[i], "halted" if world.halted[i] else "ok"
                     )
                     for i, name in enumerate(world.names)
                 ],

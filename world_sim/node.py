@@ -432,18 +432,6 @@ def _declared(items: list[Any]) -> Iterator[None]:
                 log.debug("undeclare failed: %s", exc)
 
 
-def _row(name: str, pose: NDArray[np.float64], u: NDArray[np.float64], src: str) -> TrajectoryRow:
-    return TrajectoryRow(
-        robot=name,
-        x=float(pose[0]),
-        y=float(pose[1]),
-        theta=float(pose[2]),
-        v=float(u[0]),
-        omega=float(u[1]),
-        cmd=src,
-    )
-
-
 def _finish_stats(stats: WorldStats, inbox: Inbox, world: World, dt: float) -> None:
     stats.sim_time = stats.ticks * dt
     if stats.wall_time > 0:
@@ -467,7 +455,7 @@ def _record(
         c = stats.robots[n]
         setattr(c, src, getattr(c, src) + 1)
         c.limited += int(rep.limited[i])
-        rows.append(_row(n, rep.poses[i], rep.applied[i], src))
+        rows.append(TrajectoryRow.from_arrays(n, rep.poses[i], rep.applied[i], src))
     new = rep.contacts.newly_halted
     for a, b in rep.contacts.collisions:
         if a in new or b in new:
@@ -719,7 +707,9 @@ def run(
                 k,
                 k * w.dt,
                 [
-                    _row(n, world.poses[i], np.zeros(2), "halted" if world.halted[i] else "none")
+                    TrajectoryRow.from_arrays(
+                        n, world.poses[i], np.zeros(2), "halted" if world.halted[i] else "none"
+                    )
                     for i, n in enumerate(names)
                 ],
             )

@@ -30,7 +30,7 @@ from pathlib import Path
 from types import TracebackType
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "CMD_SOURCES",
@@ -59,6 +59,15 @@ class TrajectoryRow:
     v: float
     omega: float
     cmd: str = "ok"
+
+    @classmethod
+    def from_arrays(
+        cls, robot: str, pose: ArrayLike, u: ArrayLike, cmd: str = "ok"
+    ) -> TrajectoryRow:
+        """A row from a pose ``(3,)`` ``(x, y, theta)`` and an applied command ``(2,)``."""
+        p = np.asarray(pose, dtype=np.float64).reshape(3)
+        c = np.asarray(u, dtype=np.float64).reshape(2)
+        return cls(robot, float(p[0]), float(p[1]), float(p[2]), float(c[0]), float(c[1]), cmd)
 
 
 class TrajectoryWriter:
