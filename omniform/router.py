@@ -9,14 +9,13 @@ with the same endpoints serves the same purpose.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
-from types import FrameType
 from typing import Any
 
 from omniform.bus import BusError, BusOptions, add_bus_arguments, make_config, options_from_args
+from omniform.lifecycle import install_stop_handlers
 
 __all__ = ["configure", "run", "run_cli"]
 
@@ -60,13 +59,7 @@ def run_cli(args: argparse.Namespace) -> int:
         print("omniform router: --duration must be > 0", file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        del signum, frame
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    install_stop_handlers(stop)
     import zenoh
 
     try:

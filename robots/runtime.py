@@ -7,14 +7,13 @@ installs the signal handlers and opens the session.
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import Any
+
+from omniform.lifecycle import stop_on_signals
 
 __all__ = [
     "LoopBounds",
@@ -65,27 +64,6 @@ class NodeStats:
         ]
         parts += [f"{k}={v}" for k, v in self.extra.items()]
         return f"exit={self.exit_reason} " + " ".join(parts)
-
-
-@contextmanager
-def stop_on_signals(stop: threading.Event) -> Iterator[threading.Event]:
-    """Within the block, SIGINT and SIGTERM set ``stop`` instead of killing the process (main
-    thread only); the previous handlers are restored afterwards."""
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        del signum, frame
-        stop.set()
-
-    previous: dict[int, Any] = {}
-    in_main = threading.current_thread() is threading.main_thread()
-    if in_main:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, handler)
-    try:
-        yield stop
-    finally:
-        for signum, old in previous.items():
-            signal.signal(signum, old)
 
 
 def command_publisher(session: Any, key: str) -> Any:

@@ -16,18 +16,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import msgpack
 
 from omniform.bus import BusOptions, Keys, make_config
+from omniform.lifecycle import install_stop_handlers
 from omniform.wire import CameraFrame, CmdVel, WireError, decode_camera_frame, decode_clock, encode
 
 
@@ -191,13 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--idle-timeout", type=float, default=60.0)
     args = ap.parse_args(argv)
     stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        del signum, frame
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    install_stop_handlers(stop)
     import zenoh
 
     opts = BusOptions(mode="client", connect=(args.connect,))

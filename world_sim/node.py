@@ -60,7 +60,6 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -68,6 +67,7 @@ from numpy.typing import NDArray
 
 from omniform.bus import BusError, Keys, add_bus_arguments, make_config, options_from_args
 from omniform.deploy.scenario import CLOCKS, Scenario, ScenarioError, load_scenario
+from omniform.lifecycle import install_stop_handlers
 from omniform.perception.camera import CameraModel
 from omniform.wire import (
     CameraFrame,
@@ -806,15 +806,7 @@ def run_cli(args: argparse.Namespace) -> int:
         print("omniform world: --max-resends must be >= 0", file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        del signum, frame
-        stop.set()
-
-    import signal
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    install_stop_handlers(stop)
     import zenoh
 
     frames = make_frame_source(scenario)  # before the session: a bad setup fails early
