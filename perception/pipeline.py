@@ -123,6 +123,10 @@ class PerceptionConfig:
             ground's motions differ by this much (px); below half of it, no dense radius.
         dense_contrast: the step in the pixels' motion evidence must exceed this many standard
             deviations of it for the edge to count.
+        merge_factor, merge_margin_px: a group spread over more than ``merge_factor`` times a
+            robot's image size at its radius plus the margin (px) holds several robots: while
+            the leader is tracked it is cut down to its tracks near the predicted leader
+            position (see :meth:`FollowerPerception._split_merged`).
     """
 
     window: int = 10
@@ -153,6 +157,8 @@ class PerceptionConfig:
     dense_reach: float = 0.12
     dense_shift_px: float = 4.0
     dense_contrast: float = 1.0
+    merge_factor: float = 1.6
+    merge_margin_px: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -450,6 +456,46 @@ class FollowerPerception:
             return None
         return float(radius_for_ground_distance(D, cam.xi, self.ref_depth))
 
+    def _predicted(self, t: float, u_f: FloatArray) -> FloatArray | None:
+        """The leader track's position ``(2,)`` predicted to ``t`` (its own ``d`` plus the image
+        motion the follower's ``u_f`` causes there); ``None`` without a live track."""
+        tk = self.track
+        if tk is None or tk.lost:
+            return None
+        xy = tk.xy
+        dt = max(0.0, float(t) - tk.t)
+        Hx = interaction_matrix(xy, self.camera.xi, -self.ref_depth)
+        rate = Hx @ np.asarray(u_f, dtype=np.float64) + tk.d
+        if not np.all(np.isfinite(rate)):
+            rate = tk.d
+        return np.asarray(xy + dt * rate)
+
+    def _split_merged(
+        self, last: FloatArray, m: NDArray[np.bool_], body: BodyModel, xy_pred: FloatArray
+    ) -> NDArray[np.bool_]:
+        """A group ``m (n,)`` (tracks' calibrated positions this frame ``last (n, 2)``) whose
+        spread is larger than one robot's image at its radius (``merge_factor`` times the body
+        model's extent plus ``merge_margin_px``) holds several robots moving alike (measured on
+        five-followers: the leader and the robot between it and the follower merged for
+        seconds, their joint reference point sat between them, and the track, coasting, took
+        it and switched robots). Such a group is cut down to its tracks within one robot's
+        image of the leader track's prediction ``xy_pred (2,)``: the leader's own part, or no
+        tracks at all (then it is no candidate: its reference point is no robot's)."""
+        cfg = self.config
+        p = last[m]
+        margin = cfg.merge_margin_px / self.camera.focal_px
+        c = np.median(p, axis=0)
+        e_g = float(body.extent_at(np.hypot(c[0], c[1])))
+        span = float(max(np.ptp(p[:, 0]), np.ptp(p[:, 1])))
+        if span <= cfg.merge_factor * e_g + margin:
+            return m
+        e_t = float(body.extent_at(np.hypot(xy_pred[0], xy_pred[1])))
+        near = np.linalg.norm(last - xy_pred[None, :], axis=1) <= 0.75 * e_t + margin
+        out = m & near
+        if int(out.sum()) < cfg.min_group_tracks:
+            return np.zeros_like(m)
+        return out
+
     def _near_track(self, ref: FloatArray, body: BodyModel) -> bool:
         """Whether a group's reference point ``(2,)`` is within two robot image sizes of the
         leader track's position (the dense radius is only worth its time for candidates the
@@ -604,8 +650,11 @@ class FollowerPerception:
         groups: list[GroupInfo] = []
         z_list: list[FloatArray] = []
         r_list: list[FloatArray] = []
+        xy_pred = self._predicted(t, u_f)
         for g in range(1, int(labels.max(initial=0)) + 1):
             m = labels == g
+            if xy_pred is not None and int(m.sum()) > 0:
+                m = self._split_merged(win.positions[:, -1, :], m, body, xy_pred)
             cnt = int(m.sum())
             if cnt == 0:
                 continue

@@ -4,6 +4,7 @@ truth, keeping its own leader among several robots, loss, bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -325,3 +326,59 @@ def test_rendered_line_inner_robot_radius() -> None:
     assert sum(e.ok for e in ests[15:]) >= 0.9 * len(ests[15:])
     assert abs(float(np.median(dr[15:]))) < RADIUS_BOUND
     assert float(np.max(np.abs(dr[15:]))) < 3 * RADIUS_BOUND
+
+
+# five-followers, t = 27.5 s of a measured run: leader, left1, right1, left2, right2, tail (x, y,
+# theta); in left2's image the leader and left1 (between them) move alike and the segmentation
+# merges them into one group for seconds
+FIVE = np.array(
+    [
+        [7.805, 1.138, 1.125],
+        [6.828, 1.050, 0.787],
+        [7.657, 0.128, 0.754],
+        [6.324, 1.523, 0.881],
+        [8.336, -0.365, 0.793],
+        [6.462, 0.347, 0.518],
+    ]
+)
+
+
+def _five_followers_left2(config: PerceptionConfig | None) -> tuple[np.ndarray, list]:
+    """left2's rendered view while the whole team turns rigidly with the leader (0.3 m/s,
+    0.15 rad/s) for 3 s: per-frame pixel error of the estimate from the leader's truth."""
+    sc = load_scenario("five-followers")
+    w = sc.world
+    cam = cm.CameraModel.for_image(w.xi, w.image_size[0], w.image_size[1], w.mount_height)
+    robot = dataclasses.replace(sc.robot("left2"), start=tuple(FIVE[3]))
+    perc = FollowerPerception(cam, w, robot, config, leader_start=tuple(FIVE[0]))
+    rnd = Renderer(cam, w.robot_radius, w.robot_height, seed=w.seed)
+    c, s = math.cos(FIVE[0, 2]), math.sin(FIVE[0, 2])
+    offsets = (FIVE[:, :2] - FIVE[0, :2]) @ np.array([[c, -s], [s, c]])  # in the leader frame
+    poses = FIVE.copy()
+    errs: list[float] = []
+    ests: list[LeaderEstimate] = []
+    for k in range(61):
+        est = perc.process_image(rnd.render(poses, 3)[0], k * w.dt)
+        rel = relative_pose(poses[0], poses[3])
+        xy = cm.project(np.array([[rel[0], rel[1], -w.reference_depth]]), w.xi)[0][0]
+        errs.append(float(np.linalg.norm(est.xy - xy)) * cam.focal_px)
+        ests.append(est)
+        lead = step(poses[0], np.array([0.3, 0.15]), w.dt)
+        cn, sn = math.cos(lead[2]), math.sin(lead[2])
+        poses[:, :2] = lead[:2] + offsets @ np.array([[cn, sn], [-sn, cn]])
+        poses[:, 2] = FIVE[:, 2] + (lead[2] - FIVE[0, 2])
+    return np.array(errs), ests
+
+
+def test_keeps_its_leader_when_it_merges_with_a_neighbour() -> None:
+    """Regression (five-followers, left2): the leader and the robot between it and the
+    follower, ~100 px apart, move alike and are segmented as one group; its reference point
+    lies between the two. Measured before the fix: the track coasted, its gate widened, took
+    the merged group and then stayed on the neighbour (75 px off within 2 s). Now the merged
+    group is cut down to the tracks near the prediction: the estimate stays within 6 px of
+    the truth (one robot's image is ~25 px there; ~3 px measured) and the leader is measured
+    in most frames."""
+    errs, ests = _five_followers_left2(None)
+    assert float(errs.max()) < 6.0
+    assert sum(e.ok for e in ests[10:]) >= 0.8 * len(ests[10:])
+    assert not any(e.lost for e in ests)
