@@ -272,6 +272,22 @@ class FollowerNode:
             return False
         return t - self.last_ok_t <= self.coast + 1e-9
 
+    def _new_world_run(self) -> None:
+        """Tick 0 after later ticks: a world restarted without ``--resume`` runs the scenario
+        again from its start poses, so the leader track is rebuilt from the scenario's start
+        (as at launch) and the controller's integral state is cleared. (A resumed world goes on
+        from its last tick and never sends tick 0 again.)"""
+        log.warning(
+            "%s: tick 0 after tick %d: a new world run; starting over", self.name, self.last_seq
+        )
+        self.stats.extra["world_runs"] = int(self.stats.extra.get("world_runs", 0)) + 1
+        self.perception = None
+        self.camera = None
+        self.controller.reset()
+        self.last_seq = -1
+        self.last_t = None
+        self.last_ok_t = None
+
     def prepare(self, camera: CameraModel) -> None:
         """Build the perception for ``camera`` now (imports, lifted rays, filters), so that the
         first frame is not slow. A first frame with another calibration rebuilds it."""
@@ -304,8 +320,10 @@ class FollowerNode:
             self.stats.ignored += 1
             return None
         if frame.seq <= self.last_seq:
-            self.stats.ignored += 1
-            return None
+            if not (frame.seq == 0 and self.last_seq > 0):
+                self.stats.ignored += 1
+                return None
+            self._new_world_run()
         cam = camera_of(frame)
         if self.camera is None or (self.stats.extra["frames"] == 0 and cam != self.camera):
             self.prepare(cam)  # the first frame's calibration is the one that counts

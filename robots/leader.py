@@ -82,8 +82,12 @@ class LeaderNode:
             self.done = True
             return None
         if clock.tick <= self.last_tick:
-            self.stats.ignored += 1
-            return None
+            if not (clock.tick == 0 and self.last_tick > 0):
+                self.stats.ignored += 1
+                return None
+            # tick 0 after later ticks: a world restarted without --resume, a new run
+            log.warning("tick 0 after tick %d: a new world run; starting over", self.last_tick)
+            self.stats.extra["world_runs"] = int(self.stats.extra.get("world_runs", 0)) + 1
         self.last_tick = clock.tick
         v, omega = self.robot.command_at(clock.t)
         return CmdVel(robot=self.robot.name, seq=clock.tick, t=clock.t, v=v, omega=omega)

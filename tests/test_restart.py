@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ProcGroup, omniform_cmd
+from procs import ProcGroup, free_ports, omniform_cmd
 from test_netns import Tail, in_formation
 
 from omniform.deploy.restart import Restarter, RestartPolicy
@@ -274,3 +274,55 @@ def test_resume_point_continues_the_physics_exactly(tmp_path: Path) -> None:
         load_resume(path, sc, max_ticks=5)
     with pytest.raises(ResumeError):
         load_resume(tmp_path / "missing.csv", sc)
+
+
+@pytest.mark.slow
+def test_a_new_world_run_without_resume_is_followed_from_the_start(tmp_path: Path) -> None:
+    """The world is SIGKILLed mid-run and a new one is started *without* --resume: it runs the
+    scenario again from tick 0 and the start poses; the robots, still up, take tick 0 as a new
+    run, start over (the follower's leader track from the scenario's start) and answer every
+    tick of it, and the followers reach the formation again."""
+    from omniform.world_sim.trajectory import read_trajectory
+
+    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
+    text = text.replace('encoding = "mono8"', 'encoding = "features"')
+    text = text.replace("duration = 16.0", "duration = 6.0")
+    scenario = tmp_path / "new-run.toml"
+    scenario.write_text(text, encoding="utf-8")
+    sc = load_scenario(scenario)
+    (port,) = free_ports(1)
+    ep = f"tcp/127.0.0.1:{port}"
+    bus = ["--mode", "client", "--connect", ep]
+    with ProcGroup() as g:
+        router = g.spawn(omniform_cmd("router", "--listen", ep), name="router")
+        router.wait_for_line("listening on", 30.0)
+        robots = [
+            g.spawn(omniform_cmd("robot", r.role, r.name, str(scenario), *bus), name=r.name)
+            for r in sc.robots
+        ]
+        first = tmp_path / "run1"
+        world1 = g.spawn(omniform_cmd("world", str(scenario), "--out", str(first), *bus))
+        tail = Tail(first / "trajectory.csv", sc.names)
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            tail.poll()
+            if tail.last() >= 40:
+                break
+            assert world1.returncode is None, world1.output()
+            time.sleep(0.05)
+        assert tail.last() >= 40, world1.output()
+        world1.kill()
+        second = tmp_path / "run2"
+        world2 = g.spawn(omniform_cmd("world", str(scenario), "--out", str(second), *bus))
+        assert world2.wait(90.0) == 0, world2.output()
+        for proc in robots:  # the new run's done clock ends every robot
+            assert proc.wait(30.0) == 0, proc.output()
+    tr = read_trajectory(second / "trajectory.csv")
+    assert list(tr.ticks) == list(range(sc.world.steps + 1))
+    for i, r in enumerate(sc.robots):
+        np.testing.assert_allclose(tr.poses[i, 0], r.start, atol=1e-6)
+        answered = tr.sources[i, :-1]
+        assert np.sum(answered != "ok") <= 1, (r.name, [s for s in answered if s != "ok"])
+    last = {n: (*tr.poses[i, -2], 0.0, 0.0, "ok") for i, n in enumerate(tr.names)}
+    for f in ("left", "right"):
+        assert in_formation(sc, last, f)

@@ -185,6 +185,20 @@ def test_leader_ignores_old_ticks_and_stops_on_done() -> None:
     assert lead.done
 
 
+def test_leader_starts_over_when_a_new_world_run_begins() -> None:
+    """A world restarted without --resume sends tick 0 again: the leader answers it (a
+    duplicate of an old tick is still ignored)."""
+    lead = LeaderNode(scenario().robot("leader"))
+    for k in range(4):
+        assert lead.on_clock(Clock(tick=k, t=0.05 * k, dt=0.05)) is not None
+    again = lead.on_clock(Clock(tick=0, t=0.0, dt=0.05))
+    assert again is not None
+    assert again.seq == 0
+    assert lead.stats.extra["world_runs"] == 1
+    assert lead.on_clock(Clock(tick=0, t=0.0, dt=0.05)) is None
+    assert lead.on_clock(Clock(tick=1, t=0.05, dt=0.05)) is not None
+
+
 @given(st.binary(max_size=200))
 def test_leader_drops_garbage(data: bytes) -> None:
     lead = LeaderNode(scenario().robot("leader"))
@@ -291,6 +305,24 @@ def test_coasting_on_the_track_prediction_is_bounded_in_time() -> None:
     assert not ctl2.calls
     with pytest.raises(FollowerError):
         FollowerNode(scenario(), "follower1", lambda *a: FakePerception(ok_estimate), coast=-1.0)
+
+
+def test_follower_starts_over_when_a_new_world_run_begins() -> None:
+    """Tick 0 after later ticks rebuilds the perception from the scenario's start and resets
+    the controller; the new run's frames are answered, its duplicates are not."""
+    n, made, ctl = node()
+    for k in range(5):
+        assert n.on_payload(frame(seq=k)) is not None
+    first = made["perception"]
+    resets = ctl.resets
+    out = n.on_payload(frame(seq=0))
+    assert out is not None
+    assert out.cmd.seq == 0
+    assert made["perception"] is not first
+    assert ctl.resets == resets + 1
+    assert n.stats.extra["world_runs"] == 1
+    assert n.on_payload(frame(seq=0)) is None
+    assert n.on_payload(frame(seq=1)) is not None
 
 
 def test_follower_drops_other_robots_old_frames_and_camera_changes() -> None:
