@@ -39,6 +39,7 @@ from omniform.robots.runtime import (
     NodeStats,
     command_publisher,
     payload_bytes,
+    receive_loop,
     stop_on_signals,
     telemetry_publisher,
     wait_matched,
@@ -452,37 +453,17 @@ def run(
     wait_matched(cmd_pub, stop, b.first_wait)
     token = session.liveliness().declare_token(keys.alive)
     stats = node.stats
-    last_msg = time.monotonic()
-    seen_any = False
+
+    def handle(payload: bytes, received: float) -> None:
+        out = node.on_payload(payload, received)
+        if out is None:
+            return
+        cmd_pub.put(encode(out.cmd))
+        est_pub.put(encode(out.estimate))
+        stats.published += 1
+
     try:
-        while True:
-            if stop.is_set():
-                stats.exit_reason = "signal"
-                break
-            if done.is_set():
-                stats.exit_reason = "done"
-                break
-            if stats.handled >= b.max_messages:
-                stats.exit_reason = "max_messages"
-                break
-            if clock_seen.is_set() and not seen_any:
-                seen_any, last_msg = True, time.monotonic()
-            idle = time.monotonic() - last_msg
-            if idle > (b.idle_timeout if seen_any else b.first_wait):
-                stats.exit_reason = "idle"
-                break
-            got = frames.take(b.poll)
-            if got is None:
-                continue
-            seen_any = True
-            last_msg = time.monotonic()
-            payload, received = got
-            out = node.on_payload(payload, received)
-            if out is None:
-                continue
-            cmd_pub.put(encode(out.cmd))
-            est_pub.put(encode(out.estimate))
-            stats.published += 1
+        receive_loop(frames, handle, stats, b, stop, done.is_set, heard=clock_seen.is_set)
         stats.extra["overwritten"] = frames.overwritten
     finally:
         frames.close()

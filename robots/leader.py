@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import sys
 import threading
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,6 +23,7 @@ from omniform.robots.runtime import (
     NodeStats,
     command_publisher,
     payload_bytes,
+    receive_loop,
     wait_matched,
 )
 from omniform.wire import Clock, CmdVel, WireError, decode_clock, encode
@@ -109,32 +109,16 @@ def run(
     wait_matched(pub, stop, b.first_wait)
     token = session.liveliness().declare_token(keys.alive)
     stats = node.stats
-    last_msg = time.monotonic()
-    seen_any = False
+
+    def handle(payload: bytes, received: float) -> None:
+        del received
+        cmd = node.on_payload(payload)
+        if cmd is not None:
+            pub.put(encode(cmd))
+            stats.published += 1
+
     try:
-        while True:
-            if stop.is_set():
-                stats.exit_reason = "signal"
-                break
-            if node.done:
-                stats.exit_reason = "done"
-                break
-            if stats.handled >= b.max_messages:
-                stats.exit_reason = "max_messages"
-                break
-            idle = time.monotonic() - last_msg
-            if idle > (b.idle_timeout if seen_any else b.first_wait):
-                stats.exit_reason = "idle"
-                break
-            got = inbox.take(b.poll)
-            if got is None:
-                continue
-            seen_any = True
-            last_msg = time.monotonic()
-            cmd = node.on_payload(got[0])
-            if cmd is not None:
-                pub.put(encode(cmd))
-                stats.published += 1
+        receive_loop(inbox, handle, stats, b, stop, lambda: node.done)
     finally:
         inbox.close()
         token.undeclare()

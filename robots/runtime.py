@@ -11,14 +11,18 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 from omniform.lifecycle import stop_on_signals
+from omniform.robots.mailbox import Latest
+
+T = TypeVar("T")
 
 __all__ = [
     "LoopBounds",
     "NodeStats",
     "command_publisher",
+    "receive_loop",
     "stop_on_signals",
     "telemetry_publisher",
     "wait_matched",
@@ -115,3 +119,44 @@ def payload_bytes(sample: Any) -> bytes:
 
 
 Callback = Callable[[Any], None]
+
+
+def receive_loop(
+    inbox: Latest[T],
+    handle: Callable[[T, float], None],
+    stats: NodeStats,
+    bounds: LoopBounds,
+    stop: threading.Event,
+    done: Callable[[], bool],
+    heard: Callable[[], bool] = lambda: False,
+) -> None:
+    """The robots' bounded receive loop: hand the newest message and its arrival time to
+    ``handle`` until ``stop`` is set (exit reason ``signal``), ``done()`` (``done``),
+    ``bounds.max_messages`` were handled (``max_messages``) or nothing arrived for
+    ``bounds.first_wait`` s before the first message / ``bounds.idle_timeout`` s after it
+    (``idle``). ``heard()`` true counts as a first sign of the world (e.g. its clock) even when
+    no message of ours came yet. Sets ``stats.exit_reason``."""
+    last_msg = time.monotonic()
+    seen_any = False
+    while True:
+        if stop.is_set():
+            stats.exit_reason = "signal"
+            return
+        if done():
+            stats.exit_reason = "done"
+            return
+        if stats.handled >= bounds.max_messages:
+            stats.exit_reason = "max_messages"
+            return
+        if not seen_any and heard():
+            seen_any, last_msg = True, time.monotonic()
+        idle = time.monotonic() - last_msg
+        if idle > (bounds.idle_timeout if seen_any else bounds.first_wait):
+            stats.exit_reason = "idle"
+            return
+        got = inbox.take(bounds.poll)
+        if got is None:
+            continue
+        seen_any = True
+        last_msg = time.monotonic()
+        handle(*got)
