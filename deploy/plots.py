@@ -80,6 +80,10 @@ def plot_trajectories(traj: Trajectory, sc: Scenario, path: Path, every_s: float
     ax.set_title(f"{sc.world.name}: trajectories (o start, s end, bodies every {every_s:g} s)")
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=8)
+    return _save(plt, fig, path)
+
+
+def _save(plt: Any, fig: Any, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -106,10 +110,7 @@ def plot_errors(traj: Trajectory, sc: Scenario, path: Path) -> Path:
     ax_b.set_title(f"{sc.world.name}: formation errors (band: in formation)")
     ax_b.set_ylim(-60, 60)
     ax_d.set_ylim(-60, 150)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_separation(traj: Trajectory, sc: Scenario, path: Path) -> Path:
@@ -128,10 +129,7 @@ def plot_separation(traj: Trajectory, sc: Scenario, path: Path) -> Path:
     ax.set_title(f"{sc.world.name}: distance to the nearest robot (centres)")
     ax.grid(True, lw=0.3)
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def write_plots(traj: Trajectory, sc: Scenario, out_dir: Path) -> list[Path]:

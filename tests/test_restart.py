@@ -24,6 +24,21 @@ SCHEDULE = [[0.0, 0.1, 0.0], [4.5, 0.0, 0.0], [18.0, 0.1, 0.0]]
 KILL_AT = 4.0  # sim s
 
 
+def _short_two(tmp_path: Path, name: str, duration: float, schedule: object = None) -> Path:
+    """tests/data/short-two.toml as features frames, with another duration (and schedule)."""
+    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
+    text = text.replace('encoding = "mono8"', 'encoding = "features"')
+    if schedule is not None:
+        text = text.replace("schedule = [[0.0, 0.3, 0.0]]", f"schedule = {schedule}")
+    text = text.replace("duration = 16.0", f"duration = {duration}")
+    assert f"duration = {duration}" in text
+    if schedule is not None:
+        assert f"schedule = {schedule}" in text
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
 def test_backoff_is_exponential_and_capped() -> None:
     p = RestartPolicy(max_restarts=8, initial_delay=0.5, factor=2.0, max_delay=5.0)
     assert [p.delay(i) for i in range(6)] == [0.5, 1.0, 2.0, 4.0, 5.0, 5.0]
@@ -80,17 +95,11 @@ def _robot_pid(name: str, token: str) -> int:
 
 @pytest.mark.slow
 def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) -> None:
-    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
-    text = text.replace('encoding = "mono8"', 'encoding = "features"')
     # the leader parks while the follower is restarted, then drives on: the new process knows
     # only the start poses to initialise its leader track, and in lockstep the world runs on
     # faster than real time without it: with a leader that drives on meanwhile, the new
     # process has been seen to take the other follower for its leader (docs/deploy.md)
-    text = text.replace("schedule = [[0.0, 0.3, 0.0]]", f"schedule = {SCHEDULE}")
-    text = text.replace("duration = 16.0", "duration = 26.0")
-    assert f"schedule = {SCHEDULE}" in text and "duration = 26.0" in text
-    scenario = tmp_path / "restart-two.toml"
-    scenario.write_text(text, encoding="utf-8")
+    scenario = _short_two(tmp_path, "restart-two.toml", 26.0, SCHEDULE)
     sc = load_scenario(scenario)
     out = tmp_path / "out"
     tail = Tail(out / "trajectory.csv", sc.names)
@@ -176,11 +185,7 @@ def _world_pid(token: str) -> int:
 def test_killed_world_is_restarted_and_the_robots_resume(tmp_path: Path) -> None:
     from omniform.world_sim.trajectory import read_trajectory
 
-    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
-    text = text.replace('encoding = "mono8"', 'encoding = "features"')
-    text = text.replace("duration = 16.0", "duration = 12.0")
-    scenario = tmp_path / "world-restart.toml"
-    scenario.write_text(text, encoding="utf-8")
+    scenario = _short_two(tmp_path, "world-restart.toml", 12.0)
     sc = load_scenario(scenario)
     out = tmp_path / "out"
     tail = Tail(out / "trajectory.csv", sc.names)
@@ -284,11 +289,7 @@ def test_a_new_world_run_without_resume_is_followed_from_the_start(tmp_path: Pat
     tick of it, and the followers reach the formation again."""
     from omniform.world_sim.trajectory import read_trajectory
 
-    text = (REPO / "tests" / "data" / "short-two.toml").read_text()
-    text = text.replace('encoding = "mono8"', 'encoding = "features"')
-    text = text.replace("duration = 16.0", "duration = 6.0")
-    scenario = tmp_path / "new-run.toml"
-    scenario.write_text(text, encoding="utf-8")
+    scenario = _short_two(tmp_path, "new-run.toml", 6.0)
     sc = load_scenario(scenario)
     (port,) = free_ports(1)
     ep = f"tcp/127.0.0.1:{port}"
