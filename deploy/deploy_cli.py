@@ -13,6 +13,11 @@ to that machine (to ``--remote-dir``, default: where it was written) holding
   ``credentials.txt``;
 * ``systemd/omniform-<process>.service`` with ``--systemd`` (``Restart=on-failure``).
 
+On the host, the world writes ``<host dir>/out/`` and each follower keeps its checkpoint in
+``<host dir>/state/<name>.json`` (``omniform robot follower ... --state``; the folder is made by
+the follower), so that a follower restarted on that host (by hand, or by systemd's
+``Restart=on-failure``) resumes its leader track.
+
 ``DIR/ca/`` keeps the CA key (do not copy it to any robot) and ``DIR/operator/observer.json5`` is
 a read-only (truth, telemetry) client config for a monitoring laptop. ``--security none`` makes
 plain-TCP configs (a lab network you trust), still with the short lease.
@@ -62,6 +67,7 @@ __all__ = [
     "load_hosts",
     "plan",
     "run_cli",
+    "state_path",
     "write_plan",
 ]
 
@@ -317,8 +323,15 @@ def plan(
                 conf = client(proc)
                 hp.users.append(proc)
                 argv = ("robot", role, proc, sc_file, "--config", cfg)
+                if role == "follower":  # flags after the name: commands.txt parsers rely on it
+                    argv += ("--state", state_path(base, proc))
             hp.processes.append(Process(proc, argv, f"{proc}.json5", conf))
     return out
+
+
+def state_path(base: str, name: str) -> str:
+    """Follower ``name``'s checkpoint file on a host whose folder is ``base``."""
+    return f"{base}/state/{name}.json"
 
 
 def command_argv(p: DeployPlan, proc: Process) -> list[str]:

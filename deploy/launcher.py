@@ -3,7 +3,10 @@
 1. a Zenoh router (``omniform router``) on a free loopback port;
 2. the world (``omniform world SCENARIO --connect ... --out DIR``), which waits (bounded) for
    every robot's liveliness token and camera subscription before tick 0;
-3. one process per robot (``omniform robot leader|follower NAME SCENARIO --connect ...``).
+3. one process per robot (``omniform robot leader|follower NAME SCENARIO --connect ...``); each
+   follower keeps its checkpoint in ``DIR/state/<name>.json`` (``--state``), so that a follower
+   restarted by the restart policy resumes its leader track (the files of an earlier run are
+   removed when a run starts, see :func:`clear_previous_run`).
 
 Every child is a client of the router, in its own process group; the launcher too waits
 (bounded) for every robot's token, and fails the run if a robot or the world exits first.
@@ -43,7 +46,16 @@ from omniform.deploy.scenario import Scenario, ScenarioError, load_scenario
 from omniform.deploy.supervisor import Child, Supervisor, omniform_argv
 from omniform.perception.camera import ground_distance_for_radius
 
-__all__ = ["LaunchError", "RunResult", "configure", "launch", "run_cli"]
+__all__ = [
+    "LaunchError",
+    "RunResult",
+    "clear_previous_run",
+    "configure",
+    "launch",
+    "robot_argv",
+    "run_cli",
+    "state_file",
+]
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -333,11 +345,51 @@ def world_argv(scenario_file: str, endpoint: str, out: Path, startup_timeout: fl
     )
 
 
+STATE_DIR = "state"
+"""The folder (under the run's output directory) of the followers' checkpoint files."""
+
+STALE_OUTPUTS = ("trajectory.csv", "world_stats.json", "metrics.json", "telemetry.json")
+
+
+def state_file(state_dir: Path, name: str) -> Path:
+    """Robot ``name``'s checkpoint file in ``state_dir``."""
+    return state_dir / f"{name}.json"
+
+
+def clear_previous_run(out: Path) -> Path:
+    """Make ``out`` ready for a new run and return its state folder ``out/state`` (created).
+
+    Removes what an earlier run left there: the trajectory, the world's statistics, the metrics,
+    the telemetry and every follower checkpoint ``out/state/*.json`` (a follower started by a new
+    run must not resume the old run's leader track; one restarted within this run reads what
+    this run wrote). Raises LaunchError when ``out`` or ``out/state`` cannot be a folder."""
+    state_dir = out / STATE_DIR
+    try:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        for name in STALE_OUTPUTS:
+            (out / name).unlink(missing_ok=True)
+        for stale in state_dir.glob("*.json"):
+            if stale.is_file():
+                stale.unlink(missing_ok=True)
+    except OSError as exc:
+        raise LaunchError(f"cannot prepare the output directory {str(out)!r}: {exc}") from exc
+    return state_dir
+
+
 def robot_argv(
-    role: str, name: str, scenario_file: str, endpoint: str, follower_args: Sequence[str] = ()
+    role: str,
+    name: str,
+    scenario_file: str,
+    endpoint: str,
+    follower_args: Sequence[str] = (),
+    state_dir: Path | None = None,
 ) -> list[str]:
-    """A robot process' command line (``follower_args`` go to followers only)."""
+    """A robot process' command line (``follower_args`` go to followers only). A follower gets
+    ``--state state_dir/<name>.json`` when ``state_dir`` is given (before ``follower_args``,
+    so that an explicit ``--state`` there wins)."""
     extra = list(follower_args) if role == "follower" else []
+    if role == "follower" and state_dir is not None:
+        extra = ["--state", str(state_file(state_dir, name)), *extra]
     return omniform_argv("robot", role, name, scenario_file, "--connect", endpoint, *extra)
 
 
@@ -360,14 +412,13 @@ def launch(
 ) -> RunResult:
     """Run a scenario end to end (see the module docstring); never leaves a child behind.
     ``follower_args``: extra ``omniform robot follower`` flags (``--coast``, ``--perception``).
-    ``restart``: restart a robot process that dies mid-run (``deploy/restart.py``)."""
+    ``restart``: restart a robot process that dies mid-run (``deploy/restart.py``); a restarted
+    follower gets the same command line, so the same checkpoint file ``out/state/<name>.json``.
+    Raises LaunchError (nothing started) when ``out`` cannot be prepared."""
     sc = load_scenario(scenario_arg)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    state_dir = clear_previous_run(out)  # old run's files; the state folder is created
     traj = out / "trajectory.csv"
-    world_stats = out / "world_stats.json"
-    for stale in (traj, world_stats, out / "metrics.json", out / "telemetry.json"):  # old run
-        stale.unlink(missing_ok=True)
     stream = stream if stream is not None else sys.stdout
     res = RunResult(out=out, trajectory=traj)
     wall_budget = timeout if timeout is not None else 20.0 * sc.world.duration + 120.0
@@ -399,7 +450,7 @@ def launch(
         # milliseconds before tick 0 has been seen to lose that tick's frame)
         world = sup.spawn("world", world_argv(source, endpoint, out, startup_timeout))
         for r in sc.robots:
-            argv = robot_argv(r.role, r.name, source, endpoint, follower_args)
+            argv = robot_argv(r.role, r.name, source, endpoint, follower_args, state_dir)
             robots.append(sup.spawn(r.name, argv))
         names = {r.name for r in sc.robots}
         deadline = time.monotonic() + startup_timeout
@@ -630,15 +681,19 @@ def run_cli(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: --restarts/--restart-delay: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    res = launch(
-        sc.source,
-        out,
-        timeout=args.timeout,
-        quiet=args.quiet,
-        plots=not args.no_plots,
-        follower_args=follower_args,
-        restart=restart,
-    )
+    try:
+        res = launch(
+            sc.source,
+            out,
+            timeout=args.timeout,
+            quiet=args.quiet,
+            plots=not args.no_plots,
+            follower_args=follower_args,
+            restart=restart,
+        )
+    except LaunchError as exc:  # the output directory could not be prepared: nothing started
+        print(f"omniform run: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     for p in res.problems:
         print(f"omniform run: {p}", file=sys.stderr)
     return res.status

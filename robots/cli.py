@@ -3,13 +3,19 @@
 The robot joins the Zenoh network from the shared bus flags; on separate machines start it with
 ``--connect tcp/<router-host>:7447``. SIGINT and SIGTERM stop it cleanly (token undeclared,
 session closed); it exits by itself when the world's clock says the run is over.
+
+A follower given ``--state PATH`` keeps its checkpoint there (its leader-track state and its last
+command, rewritten every frame) and reads it at start, so that a follower restarted mid-run (by
+``omniform run --restarts N`` or by systemd) resumes its leader track; the parent folder is created.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+from pathlib import Path
 
 from omniform.bus import BusError, add_bus_arguments, make_config, options_from_args
 
@@ -50,8 +56,32 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="follower: override a PerceptionConfig field, e.g. reacquire=true (repeatable; "
         "the process already sets lk_levels=3, reference_image=midrange)",
     )
+    parser.add_argument(
+        "--state",
+        default=None,
+        metavar="PATH",
+        help="follower: the follower's checkpoint file: written every frame, read at start so "
+        "that a restarted follower resumes its leader track; default none",
+    )
     parser.add_argument("--verbose", "-v", action="store_true", help="log at INFO level")
     add_bus_arguments(parser)
+
+
+def state_path_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be a follower's checkpoint file, or None when it can (it may not exist
+    yet; a missing parent folder is created before the follower starts)."""
+    if path.is_dir():
+        return f"--state {str(path)!r} is a directory (give the checkpoint file's path)"
+    if path.exists() and not path.is_file():
+        return f"--state {str(path)!r} exists and is not a regular file"
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                return f"--state {str(path)!r}: {str(parent)!r} is not a directory"
+            if not os.access(parent, os.W_OK | os.X_OK):
+                return f"--state {str(path)!r}: cannot write in {str(parent)!r}"
+            break
+    return None
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -62,6 +92,18 @@ def run_cli(args: argparse.Namespace) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format=f"%(asctime)s {args.name} %(levelname)s %(message)s",
     )
+    state = getattr(args, "state", None)
+    if state is not None and args.role != "follower":
+        print(
+            f"error: --state is for followers only (a {args.role} keeps no checkpoint)",
+            file=sys.stderr,
+        )
+        return 2
+    state_path = None if state is None else Path(state)
+    problem = None if state_path is None else state_path_problem(state_path)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(args.scenario)
         robot = scenario.robot(args.name)
@@ -110,4 +152,18 @@ def run_cli(args: argparse.Namespace) -> int:
     except FollowerError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    return serve_follower(scenario, args.name, conf, bounds, coast=coast, perception=overrides)
+    if state_path is not None:
+        try:
+            state_path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            print(f"error: --state {state!r}: cannot create its folder: {exc}", file=sys.stderr)
+            return 2
+    return serve_follower(
+        scenario,
+        args.name,
+        conf,
+        bounds,
+        coast=coast,
+        perception=overrides,
+        state_path=state_path,
+    )

@@ -129,6 +129,54 @@ def test_insecure_plan_uses_plain_tcp(tmp_path: Path) -> None:
     assert "/opt/omniform/pi-1/follower1.json5" in procs["follower1"].argv
 
 
+def test_followers_keep_their_checkpoint_in_their_host_folder(deployed: Path) -> None:
+    parser = build_parser()
+    states: dict[str, str] = {}
+    for host in ("base", "pi-1", "pi-2"):
+        d = deployed / "hosts" / host
+        units = {u.name: u.read_text() for u in (d / "systemd").glob("*.service")}
+        for line in (d / "commands.txt").read_text().splitlines():
+            args = parser.parse_args(shlex.split(line)[1:])
+            if args.command != "robot":
+                assert "--state" not in line  # router, world
+                continue
+            if args.role == "leader":
+                assert args.state is None
+                continue
+            # the same base as the world's --out: this host's folder
+            assert args.state == str(d / "state" / f"{args.name}.json")
+            states[args.name] = args.state
+            # the systemd unit (restarted on failure) starts the same command: the same file
+            unit = units[f"omniform-{args.name}.service"]
+            assert f"ExecStart={line}\n" in unit and f"WorkingDirectory={d}\n" in unit
+    assert set(states) == {"follower1", "follower2"}
+    world = shlex.split((deployed / "hosts" / "base" / "commands.txt").read_text().splitlines()[1])
+    assert world[1] == "world" and world[world.index("--out") + 1] == str(
+        deployed / "hosts" / "base" / "out"
+    )
+
+
+def test_state_path_follows_the_remote_dir_and_keeps_the_name_column(tmp_path: Path) -> None:
+    import sys
+
+    sc = load_scenario("paper-line")
+    hs = deploy_cli.load_hosts(_hosts(tmp_path, HOSTS.format(address="10.0.0.1", port=7447)), sc)
+    exe = f"{sys.executable} -m omniform"
+    p = deploy_cli.plan(sc, hs, secure=False, remote_dir="/opt/omniform/{host}", executable=exe)
+    parser = build_parser()
+    seen: dict[str, str | None] = {}
+    for hp in p.hosts.values():
+        for proc in hp.processes:
+            a = shlex.split(deploy_cli.command_line(p, proc))
+            name = a[5] if a[3] == "robot" else a[3]  # how tests/test_netns.py reads the lines
+            assert name == proc.name
+            args = parser.parse_args(a[3:])
+            seen[name] = getattr(args, "state", None)
+    assert seen["follower1"] == "/opt/omniform/pi-1/state/follower1.json"
+    assert seen["follower2"] == "/opt/omniform/pi-2/state/follower2.json"
+    assert seen["leader"] is None and seen["world"] is None and seen["router"] is None
+
+
 @pytest.mark.parametrize(
     ("text", "field"),
     [

@@ -10,6 +10,7 @@ import signal
 import sys
 import textwrap
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ import pytest
 from omniform.deploy import launcher, report
 from omniform.deploy.launcher import FollowerTelemetry, Monitor
 from omniform.deploy.scenario import load_scenario
-from omniform.deploy.supervisor import Supervisor, group_exists
+from omniform.deploy.supervisor import Child, Supervisor, group_exists
 from omniform.perception.camera import ground_distance_for_radius
 from omniform.world_sim.trajectory import TrajectoryRow, TrajectoryWriter
 
@@ -220,3 +221,123 @@ def test_shipped_scenarios_are_held_by_the_baseline(name: str, tmp_path: Path) -
         # the turn is held too (the integral term removes the steady distance error)
         for ph in f["phases"]:
             assert ph["in_formation_fraction"] > 0.9
+
+
+# ----------------------------------------------------------------------------------------------
+# follower checkpoints: --state paths, a new run's clean slate, the same file after a restart
+
+
+def _robot_args(argv: list[str]) -> argparse.Namespace:
+    from omniform.cli import build_parser
+
+    assert argv[1:3] == ["-m", "omniform"]
+    return build_parser().parse_args(argv[3:])
+
+
+def test_followers_get_their_own_state_file_and_leaders_none(tmp_path: Path) -> None:
+    sc = load_scenario("paper-line")
+    state_dir = tmp_path / "out" / "state"
+    paths = {}
+    for r in sc.robots:
+        argv = launcher.robot_argv(
+            r.role, r.name, sc.source, "tcp/127.0.0.1:7447", ["--coast", "0.2"], state_dir
+        )
+        args = _robot_args(argv)
+        assert args.role == r.role and args.name == r.name
+        if r.role == "follower":
+            assert args.state == str(state_dir / f"{r.name}.json")
+            assert args.coast == pytest.approx(0.2)
+            paths[r.name] = args.state
+        else:
+            assert args.state is None and "--state" not in argv
+            assert "--coast" not in argv
+    assert set(paths) == {f.name for f in sc.followers}
+    assert len(set(paths.values())) == len(paths)  # one file per follower
+    # without a state folder nobody gets a checkpoint
+    f1 = launcher.robot_argv("follower", "follower1", sc.source, "tcp/127.0.0.1:7447")
+    assert _robot_args(f1).state is None
+    # an explicit --state among the follower flags comes last, so it wins
+    mine = str(tmp_path / "mine.json")
+    f1 = launcher.robot_argv(
+        "follower", "follower1", sc.source, "tcp/x:1", ["--state", mine], state_dir
+    )
+    assert _robot_args(f1).state == mine
+
+
+def test_a_new_run_removes_the_old_runs_checkpoints(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    # a fresh directory: the state folder is made
+    state_dir = launcher.clear_previous_run(out)
+    assert state_dir == out / "state" and state_dir.is_dir()
+    # what a previous run left behind
+    old = {n: state_dir / f"{n}.json" for n in ("follower1", "follower2")}
+    for p in old.values():
+        p.write_text('{"tick": 812}', encoding="utf-8")
+    (out / "trajectory.csv").write_text("tick,t\n0,0.0\n", encoding="utf-8")
+    (out / "metrics.json").write_text("{}", encoding="utf-8")
+    keep = state_dir / "README.txt"  # not a checkpoint: left alone
+    keep.write_text("notes", encoding="utf-8")
+    (out / "logs").mkdir()
+    (out / "logs" / "world.log").write_text("old log", encoding="utf-8")
+    assert launcher.clear_previous_run(out) == state_dir
+    assert not any(p.exists() for p in old.values())
+    assert not (out / "trajectory.csv").exists() and not (out / "metrics.json").exists()
+    assert keep.read_text() == "notes" and (out / "logs" / "world.log").exists()
+    assert state_dir.is_dir()
+    # a state "folder" that is a file: a clear error, nothing removed
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "state").write_text("not a folder", encoding="utf-8")
+    (bad / "trajectory.csv").write_text("tick\n", encoding="utf-8")
+    with pytest.raises(launcher.LaunchError, match="output directory"):
+        launcher.clear_previous_run(bad)
+    assert (bad / "trajectory.csv").exists()
+
+
+def test_run_refuses_an_output_directory_it_cannot_prepare(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    out.write_text("a file, not a folder", encoding="utf-8")
+    args = argparse.Namespace(
+        scenario="paper-line", out=out, timeout=None, no_plots=True, quiet=True
+    )
+    assert launcher.run_cli(args) == launcher.EXIT_FAILED
+    err = capsys.readouterr().err
+    assert "output directory" in err and str(out) in err
+    assert out.read_text() == "a file, not a folder"
+
+
+def test_a_restarted_follower_gets_the_same_state_file(tmp_path: Path) -> None:
+    from omniform.deploy.restart import Restarter, RestartPolicy
+
+    class Recording(Supervisor):
+        """Records the argv asked for and runs a process that exits at once in its place."""
+
+        def __init__(self, log_dir: Path) -> None:
+            super().__init__(log_dir)
+            self.asked: list[list[str]] = []
+
+        def spawn(self, name: str, argv: Sequence[str], cwd: str | Path | None = None) -> Child:
+            self.asked.append(list(argv))
+            child = super().spawn(name, py("raise SystemExit(3)"), cwd)
+            child.argv = list(argv)
+            return child
+
+    sc = load_scenario("paper-line")
+    state_dir = launcher.clear_previous_run(tmp_path / "out")
+    argv = launcher.robot_argv("follower", "follower1", sc.source, "tcp/127.0.0.1:1", (), state_dir)
+    sup = Recording(tmp_path / "logs")
+    with sup:
+        r = Restarter(sup, RestartPolicy(max_restarts=2, initial_delay=0.0))
+        child = sup.spawn("follower1", argv)
+        deadline = time.monotonic() + 20.0
+        while len(r.events) < 2 and time.monotonic() < deadline:
+            kept = r.check(child)
+            if kept is None:
+                break
+            child = kept
+            time.sleep(0.02)
+    assert len(r.events) == 2 and len(sup.asked) == 3
+    assert all(a == argv for a in sup.asked)
+    assert {_robot_args(a).state for a in sup.asked} == {str(state_dir / "follower1.json")}

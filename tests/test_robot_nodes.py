@@ -9,6 +9,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -610,3 +611,49 @@ def test_robot_cli_refuses_bad_input_before_opening_a_session(
     assert rc == 2 and "FIELD=VALUE" in err
     rc, err = run("follower", "follower1", "paper-line", "--connect", "nonsense")
     assert rc == 2 and "endpoint" in err
+
+
+def test_robot_cli_state_flag_is_for_followers_and_checked_early(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import argparse
+
+    from omniform.robots import cli
+    from omniform.robots import follower as follower_mod
+
+    parser = argparse.ArgumentParser()
+    cli.configure(parser)
+    calls: list[dict[str, Any]] = []
+
+    def fake_serve(*args: Any, **kwargs: Any) -> int:  # stands in for the session's lifetime
+        calls.append({"args": args, **kwargs})
+        return 0
+
+    monkeypatch.setattr(follower_mod, "serve", fake_serve)
+
+    def run(*argv: str) -> tuple[int, str]:
+        rc = cli.run_cli(parser.parse_args(list(argv)))
+        return rc, capsys.readouterr().err
+
+    target = tmp_path / "ckpt" / "f1.json"
+    rc, err = run("leader", "leader", "paper-line", "--state", str(target))
+    assert rc == 2 and "--state" in err and "follower" in err
+    assert not target.parent.exists()
+    # a directory, or a path under a file, cannot be the checkpoint file
+    rc, err = run("follower", "follower1", "paper-line", "--state", str(tmp_path))
+    assert rc == 2 and "--state" in err and "directory" in err
+    blocker = tmp_path / "plain-file"
+    blocker.write_text("x", encoding="utf-8")
+    rc, err = run("follower", "follower1", "paper-line", "--state", str(blocker / "f1.json"))
+    assert rc == 2 and "--state" in err and "not a directory" in err
+    rc, err = run("follower", "follower1", "paper-line", "--state", str(blocker / "a" / "f1.json"))
+    assert rc == 2 and "--state" in err
+    assert calls == []  # nothing started
+    # a good path reaches the follower as a Path; its folder is made
+    rc, err = run("follower", "follower1", "paper-line", "--state", str(target))
+    assert rc == 0, err
+    assert len(calls) == 1 and calls[0]["state_path"] == Path(str(target))
+    assert target.parent.is_dir() and not target.exists()
+    # without --state: no checkpoint
+    rc, _ = run("follower", "follower1", "paper-line")
+    assert rc == 0 and calls[1]["state_path"] is None
