@@ -15,7 +15,15 @@
   in calibrated coordinates, white acceleration noise). The measurement is a group's
   reference point and its ``d`` (14). One group per frame is associated by a Mahalanobis gate
   (chi-square on 4 dof); frames with no group inside the gate coast; after ``lost_after`` seconds
-  without an update the leader is declared lost.
+  without an update the leader is declared lost. After a blind gap (no frames: the state is
+  carried across it by :mod:`omniform.perception.deadreckon` and set with
+  :meth:`LeaderTrack.set_state`) or when joining a run without memory, the track *searches*: it
+  takes a candidate only when the association is unambiguous, since its gate is then wide
+  enough to hold other robots: the candidate must be more likely the leader than some other
+  robot (its position likelihood under the track's prediction at least that of another mover,
+  spread uniformly over the view at ``clutter_density``: a wide prediction makes every
+  candidate a poor bet) and better than the runner-up by ``ambiguity_margin`` in cost; until
+  then it coasts, towards the same loss bound.
 """
 
 from __future__ import annotations
@@ -238,6 +246,13 @@ class TrackParams:
         position_noise: extra position process noise (calibrated units / sqrt(s)).
         init_position_std: initial position uncertainty (calibrated units).
         init_d_std: initial uncertainty of ``d`` (calibrated units / s).
+        ambiguity_margin: while searching, the best candidate's cost (squared Mahalanobis
+            distance, less twice the log of its weight) must beat the runner-up's by this much
+            (9: a likelihood ratio of about 90).
+        clutter_density: while searching, the expected number of other movers (robots that are
+            not the leader) per unit of calibrated image area near the track; a candidate is
+            taken only if its position likelihood ``N(z; x, S)`` is at least this (0: no such
+            test). :meth:`LeaderTrack.step` may be given a value per step instead.
     """
 
     gate_chi2: float = 18.47
@@ -246,26 +261,34 @@ class TrackParams:
     position_noise: float = 0.01
     init_position_std: float = 0.03
     init_d_std: float = 0.25
+    ambiguity_margin: float = 9.0
+    clutter_density: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("gate_chi2", "lost_after", "accel_noise", "init_position_std", "init_d_std"):
+        names = ("gate_chi2", "lost_after", "accel_noise", "init_position_std", "init_d_std")
+        for name in (*names, "ambiguity_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise TrackError(f"{name}={v!r} must be finite and > 0")
-        if not (math.isfinite(self.position_noise) and self.position_noise >= 0.0):
-            raise TrackError(f"position_noise={self.position_noise!r} must be >= 0")
+        for name in ("position_noise", "clutter_density"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise TrackError(f"{name}={v!r} must be finite and >= 0")
 
 
 @dataclass(frozen=True)
 class TrackStep:
     """Outcome of one :meth:`LeaderTrack.step`: ``ok`` a measurement was associated (its index
     ``chosen``, ``-1`` if none), ``lost`` the track is lost, ``m2`` the candidates' squared
-    Mahalanobis distances ``(K,)``."""
+    Mahalanobis distances ``(K,)``; ``ambiguous``: searching, and no candidate could be taken
+    with confidence (several too close in cost, or the best no likelier the leader than another
+    robot)."""
 
     ok: bool
     lost: bool
     chosen: int
     m2: FloatArray
+    ambiguous: bool = False
 
 
 class LeaderTrack:
@@ -295,6 +318,7 @@ class LeaderTrack:
         self.t = float(t0)
         self.t_update = float(t0)
         self._lost = False
+        self.searching = False
 
     # -- state
     @property
@@ -312,6 +336,30 @@ class LeaderTrack:
     @property
     def lost(self) -> bool:
         return self._lost
+
+    def lose(self) -> None:
+        """Declare the leader lost (e.g. blind for longer than any prediction can bridge)."""
+        self._lost = True
+
+    def set_state(
+        self, xy: ArrayLike, d: ArrayLike, P: ArrayLike, t: float, search: bool = True
+    ) -> None:
+        """Replace the state by ``(xy (2,), d (2,))`` with covariance ``P (4, 4)`` at time ``t``
+        (a state carried across a blind gap, or restored from a checkpoint): not lost, the loss
+        bound counted from ``t``, and (``search``) searching until an unambiguous association."""
+        xy2 = np.asarray(xy, dtype=np.float64).reshape(2)
+        x = np.concatenate([xy2, np.asarray(d, dtype=np.float64).reshape(2)])
+        P4 = np.asarray(P, dtype=np.float64).reshape(4, 4)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P4)) and math.isfinite(t)):
+            raise TrackError("the state to set is not finite")
+        if np.linalg.eigvalsh(0.5 * (P4 + P4.T)).min() < -1e-12:
+            raise TrackError("the covariance to set is not positive semi-definite")
+        self.kf.x = x.reshape(4, 1)
+        self.kf.P = 0.5 * (P4 + P4.T)
+        self.t = float(t)
+        self.t_update = float(t)
+        self._lost = False
+        self.searching = bool(search)
 
     # -- filter
     def predict(self, t: float, ego_rate: ArrayLike) -> None:
@@ -340,6 +388,18 @@ class LeaderTrack:
         self.kf.predict(u=e.reshape(2, 1), B=B, F=F, Q=Q)
         self.t = float(t)
 
+    def position_log_likelihood(self, z: ArrayLike, R: ArrayLike) -> FloatArray:
+        """``log N(z_xy; x_xy, S_xy)`` ``(K,)`` of the candidates' positions ``z (K, 4)`` (first
+        two columns) under the prediction, ``S = P + R`` restricted to the position block."""
+        Z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        Rs = np.asarray(R, dtype=np.float64).reshape(-1, 4, 4)
+        y = Z[:, :2] - self.kf.x[:2, 0][None, :]
+        S = self.kf.P[None, :2, :2] + Rs[:, :2, :2]
+        sol = np.linalg.solve(S, y[..., None])[..., 0]
+        m2 = np.einsum("ki,ki->k", y, sol)
+        _, logdet = np.linalg.slogdet(S)
+        return np.asarray(-0.5 * m2 - 0.5 * logdet - math.log(2.0 * math.pi))
+
     def mahalanobis2(self, z: ArrayLike, R: ArrayLike) -> FloatArray:
         """Squared Mahalanobis distances ``(K,)`` of measurements ``z (K, 4)`` with covariances
         ``R (K, 4, 4)`` from the predicted state."""
@@ -357,6 +417,7 @@ class LeaderTrack:
         z: ArrayLike,
         R: ArrayLike,
         weight: ArrayLike | None = None,
+        clutter: float | None = None,
     ) -> TrackStep:
         """Predict to ``t``, associate one candidate inside the gate, update with it; coast if
         none; check the loss bound.
@@ -364,7 +425,11 @@ class LeaderTrack:
         ``z (K, 4)``: candidates' ``(x_ref, y_ref, d_x, d_y)``; ``R (K, 4, 4)``; K may be 0.
         Among the candidates inside the gate the one with the smallest ``m2 - 2 log(weight)``
         is taken (``weight``: e.g. the group's track count, a prior that a robot yields more
-        tracks than a fragment of one; default: all equal, the nearest)."""
+        tracks than a fragment of one; default: all equal, the nearest). While
+        :attr:`searching`, it is taken only if no other candidate in the gate comes within
+        ``ambiguity_margin`` of its cost, and only if its position likelihood is at least the
+        clutter density (``clutter``, else ``params.clutter_density``): it must be likelier the
+        leader than another mover. The first such association ends the search."""
         self.predict(t, ego_rate)
         Z = np.asarray(z, dtype=np.float64).reshape(-1, 4)
         Rs = np.asarray(R, dtype=np.float64).reshape(-1, 4, 4)
@@ -377,19 +442,31 @@ class LeaderTrack:
         if np.any(finite):
             m2[finite] = self.mahalanobis2(Z[finite], Rs[finite])
         chosen = -1
+        ambiguous = False
         if len(Z) and float(np.min(m2)) <= self.params.gate_chi2:
             wt = np.ones(len(Z)) if weight is None else np.asarray(weight, dtype=np.float64)
             cost = np.where(
                 m2 <= self.params.gate_chi2, m2 - 2.0 * np.log(np.maximum(wt, 1e-9)), np.inf
             )
             chosen = int(np.argmin(cost))
+            if self.searching and int(np.sum(np.isfinite(cost))) > 1:
+                runner_up = float(np.partition(cost, 1)[1])
+                if runner_up - float(cost[chosen]) < self.params.ambiguity_margin:
+                    chosen, ambiguous = -1, True
+            c = self.params.clutter_density if clutter is None else float(clutter)
+            if self.searching and chosen >= 0 and c > 0.0:
+                ll = float(self.position_log_likelihood(Z[chosen], Rs[chosen])[0])
+                if ll < math.log(c):
+                    chosen, ambiguous = -1, True
+        if chosen >= 0:
+            self.searching = False
             Rc = 0.5 * (Rs[chosen] + Rs[chosen].T)
             self.kf.update(Z[chosen].reshape(4, 1), R=Rc)
             self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
             self.t_update = self.t
         elif self.t - self.t_update > self.params.lost_after:
             self._lost = True
-        return TrackStep(chosen >= 0, self._lost, chosen, m2)
+        return TrackStep(chosen >= 0, self._lost, chosen, m2, ambiguous)
 
     def hold(self, t: float) -> None:
         """A static scene (the follower does not move and nothing moves in its image): absence

@@ -15,8 +15,10 @@ the window), ``segmentation`` (paper baseline or robust), ``egomotion`` (13)-(14
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,8 +36,9 @@ from omniform.perception.camera import (
     radius_for_ground_distance,
     to_polar,
 )
+from omniform.perception.deadreckon import DeadReckonError, bridge, ground_of, image_jacobian
 from omniform.perception.egomotion import EgoMotionError, estimate_ego_motion, feedforward_polar
-from omniform.perception.leader_track import BodyModel, LeaderTrack, TrackParams
+from omniform.perception.leader_track import BodyModel, LeaderTrack, TrackError, TrackParams
 from omniform.perception.segmentation import (
     METHODS,
     SegmentationError,
@@ -52,6 +55,8 @@ from omniform.perception.tracking import (
 from omniform.robots.unicycle import relative_pose
 
 FloatArray = NDArray[np.float64]
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "FollowerPerception",
@@ -127,6 +132,26 @@ class PerceptionConfig:
             robot's image size at its radius plus the margin (px) holds several robots: while
             the leader is tracked it is cut down to its tracks near the predicted leader
             position (see :meth:`FollowerPerception._split_merged`).
+        max_frame_gap: frames further apart than this (s) do not share a window: the gap is
+            blind (a cut link, a stalled or restarted process). The tracks start afresh and the
+            leader track is carried across the gap on the ground plane
+            (:mod:`omniform.perception.deadreckon`: the leader keeps its velocity, the follower
+            executes its last command until the world's watchdog stops it), then searches: it
+            re-acquires only an unambiguous candidate (see :class:`LeaderTrack`).
+        gap_accel: the leader's unknown acceleration over a blind gap (m/s^2, 1 sigma per axis,
+            constant over the gap): its position uncertainty grows as ``gap_accel T^2 / 2``.
+        max_blind: a blind gap longer than this (s) is not bridged: the leader is lost.
+        ambiguity_margin: while searching, the cost margin by which the best candidate must
+            beat the runner-up (see :class:`TrackParams`).
+        other_movers, clutter_radius: a searching track weighs a candidate against the other
+            movers it could be: the scenario's robots other than this follower and its leader,
+            plus ``other_movers`` (people, vehicles), expected anywhere within
+            ``clutter_radius`` m of the leader (0: twice this follower's desired distance; the
+            robots of a formation keep close to each other). The candidate's position
+            likelihood under the prediction must beat that density (both on the ground).
+        join_std: joining a run in progress without a checkpoint (:meth:`join`): the position
+            uncertainty (calibrated) of the prior at the desired formation position; wide, so
+            that only a candidate alone in view is taken.
     """
 
     window: int = 10
@@ -159,6 +184,13 @@ class PerceptionConfig:
     dense_contrast: float = 1.0
     merge_factor: float = 1.6
     merge_margin_px: float = 4.0
+    max_frame_gap: float = 0.3
+    gap_accel: float = 0.05
+    max_blind: float = 10.0
+    ambiguity_margin: float = 9.0
+    other_movers: float = 0.1
+    clutter_radius: float = 0.0
+    join_std: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -176,6 +208,9 @@ class LeaderEstimate:
         u_f: ``(2,)`` the follower's own ``(v, omega)`` estimated from the background (13).
         n_tracks: tracks in this frame's segmentation; n_groups: moving groups found.
         timings: seconds per stage (``track``, ``segment``, ``ego``, ``filter``, ``total``).
+        searching: the track is re-acquiring its leader (after a blind gap or a join);
+        ambiguous: this frame, several candidates were too alike to choose (none taken);
+        gap: the blind gap (s) bridged before this frame (0: none).
     """
 
     t: float
@@ -189,6 +224,9 @@ class LeaderEstimate:
     n_tracks: int
     n_groups: int
     timings: dict[str, float] = field(default_factory=dict)
+    searching: bool = False
+    ambiguous: bool = False
+    gap: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -238,22 +276,35 @@ class FollowerPerception:
         config: PerceptionConfig | None = None,
         *,
         leader_start: tuple[float, float, float] | None = None,
+        n_robots: int = 2,
     ) -> None:
         """``robot`` is this follower's spec (its ``start`` pose, ``r_d``/``alpha_d``).
         ``leader_start`` is the start pose (x, y, theta rad) of the robot it follows, from the
         scenario (the follower knows where its leader starts relative to itself); without it the
         track starts on the moving group nearest the desired position. :meth:`from_scenario`
-        fills it in."""
+        fills it in, and ``n_robots``, the scenario's number of robots (the other movers a
+        searching track must not take for its leader)."""
         cfg = config if config is not None else PerceptionConfig()
         if cfg.method not in METHODS:
             raise PerceptionError(f"config.method={cfg.method!r} must be one of {METHODS}")
         if int(cfg.window) != cfg.window or cfg.window < 2:
             raise PerceptionError(f"config.window={cfg.window!r} must be an integer >= 2")
+        for name in ("max_frame_gap", "max_blind", "join_std"):
+            v = getattr(cfg, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise PerceptionError(f"config.{name}={v!r} must be finite and > 0")
+        for name in ("other_movers", "clutter_radius"):
+            v = getattr(cfg, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise PerceptionError(f"config.{name}={v!r} must be finite and >= 0")
+        if not (math.isfinite(cfg.gap_accel) and cfg.gap_accel >= 0.0):
+            raise PerceptionError(f"config.gap_accel={cfg.gap_accel!r} must be finite and >= 0")
         self.camera = camera
         self.world = world
         self.robot = robot
         self.config = cfg
         self.leader_start = leader_start
+        self.n_robots = int(n_robots)
         self.ref_depth = float(world.reference_depth)
         self.r_in_px, self.r_out_px = view_radii(
             camera,
@@ -277,6 +328,7 @@ class FollowerPerception:
             lost_after=cfg.lost_after,
             accel_noise=cfg.accel_noise * g,
             init_d_std=cfg.init_d_std * g,
+            ambiguity_margin=cfg.ambiguity_margin,
         )
         self.history = TrackHistory(camera, cfg.window)
         self._klt: KLTTracker | None = None
@@ -284,6 +336,9 @@ class FollowerPerception:
         self._t_first: float | None = None
         self.last: FrameDiagnostics | None = None
         self._u_f = np.zeros(2)
+        self._t_last: float | None = None  # the last frame's time
+        self._last_cmd: tuple[float, float, float] | None = None  # (t, v, omega) sent
+        self._gap = 0.0
 
     @classmethod
     def from_scenario(
@@ -306,7 +361,7 @@ class FollowerPerception:
         if config is None and w.encoding == "features" and w.pixel_noise > 0.0:
             # the scenario states the features' pixel noise: a floor for the thresholds
             config = PerceptionConfig(pixel_noise=max(PerceptionConfig.pixel_noise, w.pixel_noise))
-        return cls(cam, w, robot, config, leader_start=leader.start)
+        return cls(cam, w, robot, config, leader_start=leader.start, n_robots=len(scenario.robots))
 
     # ------------------------------------------------------------------------------------------
     def body(self, density: str) -> BodyModel:
@@ -524,6 +579,151 @@ class FollowerPerception:
         self.track = None
         self._t_first = None
         self.last = None
+        self._t_last = None
+        self._last_cmd = None
+        self._gap = 0.0
+
+    def clutter_density(self, xy: FloatArray | None = None) -> float:
+        """Other movers per unit of ground area near the leader (per m^2; see
+        ``PerceptionConfig.clutter_radius``), or, given the track's image position ``xy (2,)``,
+        per unit of calibrated image area there (times ``|det d p / d xy|``)."""
+        cfg = self.config
+        radius = cfg.clutter_radius
+        if radius <= 0.0:
+            D = ground_distance_for_radius(self.robot.r_d, self.camera.xi, self.ref_depth)
+            radius = 2.0 * float(D) if math.isfinite(float(D)) else 2.0
+        n = max(0, int(self.n_robots) - 2) + cfg.other_movers
+        c = float(n / (math.pi * radius * radius))
+        if xy is None:
+            return c
+        try:
+            p = ground_of(xy, self.camera.xi, self.ref_depth)
+        except DeadReckonError:
+            return c
+        det = abs(float(np.linalg.det(image_jacobian(p, self.camera.xi, self.ref_depth))))
+        return c / det if det > 0.0 else c
+
+    # -- blind gaps, checkpoints, joining -------------------------------------------------------
+    def command_sent(self, t: float, v: float, omega: float) -> None:
+        """The follower sent ``(v, omega)`` for its frame at ``t``: its motion over a blind gap
+        that starts after that frame is dead-reckoned from it."""
+        if math.isfinite(t) and math.isfinite(v) and math.isfinite(omega):
+            self._last_cmd = (float(t), float(v), float(omega))
+
+    def ego_over_gap(self, t0: float, T: float) -> FloatArray:
+        """``(K, 3)`` segments ``(duration, v, omega)`` the follower is expected to execute over
+        a blind gap of ``T`` s after its frame at ``t0``: its last command, for as long as the
+        world keeps applying it (``watchdog`` s on a realtime clock; one tick in lockstep, where
+        an unanswered tick stops the robot), then standing."""
+        w = self.world
+        hold = float(w.watchdog) if w.clock == "realtime" else float(w.dt)
+        v = om = 0.0
+        cmd = self._last_cmd
+        if cmd is not None and cmd[0] >= t0 - 1.5 * float(w.dt):
+            v, om = cmd[1], cmd[2]
+        h = min(max(T, 0.0), hold)
+        return np.array([[h, v, om], [max(T, 0.0) - h, 0.0, 0.0]])
+
+    def _check_gap(self, t: float) -> None:
+        """Before a frame at ``t``: if it follows the previous one by more than
+        ``max_frame_gap``, start the tracks afresh and carry the leader track across the gap."""
+        self._gap = 0.0
+        t_last = self._t_last
+        cfg = self.config
+        if t_last is None or not math.isfinite(t) or t - t_last <= cfg.max_frame_gap:
+            return
+        T = float(t - t_last)
+        self._gap = T
+        self.history.clear()
+        self._images.clear()
+        if self._klt is not None:
+            self._klt.reset()
+        tk = self.track
+        if tk is None or tk.lost:
+            return
+        if T > cfg.max_blind:
+            log.warning("blind for %.2f s (> max_blind %.2f s): leader lost", T, cfg.max_blind)
+            tk.lose()
+            return
+        ego = self.ego_over_gap(t_last, T)
+        try:
+            b = bridge(tk.xy, tk.d, tk.P, ego, self.camera.xi, self.ref_depth, cfg.gap_accel)
+        except DeadReckonError as exc:
+            log.warning("cannot dead-reckon the leader over a %.2f s gap (%s): lost", T, exc)
+            tk.lose()
+            return
+        tk.set_state(b.xy, b.d, b.P, t, search=True)
+        log.info(
+            "bridged a %.2f s blind gap: leader predicted at ground (%.2f, %.2f) m, searching",
+            T,
+            b.p[0],
+            b.p[1],
+        )
+
+    def state(self) -> dict[str, Any]:
+        """A JSON-able snapshot of what a restarted process needs to resume (the leader track
+        and the last command), or ``{}`` before any frame."""
+        tk = self.track
+        if tk is None or self._t_last is None:
+            return {}
+        return {
+            "t_frame": self._t_last,
+            "t": tk.t,
+            "xy": tk.xy.tolist(),
+            "d": tk.d.tolist(),
+            "P": tk.P.tolist(),
+            "lost": tk.lost,
+            "searching": tk.searching,
+            "last_cmd": list(self._last_cmd) if self._last_cmd is not None else None,
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Resume from :meth:`state` (a restarted process): the next frame bridges the gap
+        since ``t_frame``. Raises :class:`PerceptionError` naming the bad field."""
+
+        def arr(name: str, shape: tuple[int, ...]) -> FloatArray:
+            try:
+                a = np.asarray(state[name], dtype=np.float64)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise PerceptionError(f"state field {name!r}: missing or not numeric") from exc
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise PerceptionError(f"state field {name!r}: finite {shape} expected")
+            return a
+
+        t_frame = float(arr("t_frame", ()))
+        t = float(arr("t", ()))
+        xy, d, P = arr("xy", (2,)), arr("d", (2,)), arr("P", (4, 4))
+        cmd = state.get("last_cmd")
+        last_cmd = None
+        if cmd is not None:
+            c = arr("last_cmd", (3,))
+            last_cmd = (float(c[0]), float(c[1]), float(c[2]))
+        track = LeaderTrack(xy, t, self.params, d)
+        try:
+            track.set_state(xy, d, P, t, search=bool(state.get("searching", False)))
+        except TrackError as exc:
+            raise PerceptionError(f"state field 'P': {exc}") from exc
+        if bool(state.get("lost", False)):
+            track.lose()
+        self.reset()
+        self.track = track
+        self._t_first = t_frame
+        self._t_last = t_frame
+        self._last_cmd = last_cmd
+
+    def join(self, t: float) -> None:
+        """Join a run in progress with no memory of it (a restarted process without a usable
+        checkpoint): the scenario's start poses say nothing about now, so the track starts at
+        the desired formation position with a wide prior (``join_std``) and searches: it takes
+        its leader only when one candidate stands out (alone in view, in practice)."""
+        self.reset()
+        want = polar_to_cartesian(np.array([self.robot.r_d, self.robot.alpha_d]))
+        track = LeaderTrack(want, t, self.params)
+        sd = self.config.join_std
+        sv = 10.0 * self.params.init_d_std
+        track.set_state(want, np.zeros(2), np.diag([sd * sd] * 2 + [sv * sv] * 2), t)
+        self.track = track
+        self._t_first = float(t)
 
     # ------------------------------------------------------------------------------------------
     def process_image(self, image: NDArray[np.uint8], t: float) -> LeaderEstimate:
@@ -542,6 +742,7 @@ class FollowerPerception:
                 lk_levels=cfg.lk_levels,
                 fb_threshold_px=cfg.fb_threshold_px,
             )
+        self._check_gap(float(t))
         try:
             ids, uv = self._klt.track(image)
         except TrackingError as exc:
@@ -560,6 +761,7 @@ class FollowerPerception:
         p = np.asarray(uv, dtype=np.float64)
         if i.ndim != 1 or p.shape != (i.shape[0], 2):
             raise PerceptionError(f"ids (M,) and uv (M, 2) expected, got {i.shape}, {p.shape}")
+        self._check_gap(float(t))
         keep = in_view(p, self.camera, self.r_in_px, self.r_out_px)
         return self._process(i[keep], p[keep], t, "surface", time.perf_counter() - t0)
 
@@ -576,6 +778,7 @@ class FollowerPerception:
             self.history.push(ids, uv, t)
         except TrackingError as exc:
             raise PerceptionError(str(exc)) from exc
+        self._t_last = float(t)
         if self._t_first is None:
             self._t_first = float(t)
         win = self.history.window()
@@ -721,6 +924,7 @@ class FollowerPerception:
         tf = time.perf_counter()
         chosen = -1
         ok = False
+        ambiguous = False
         if self.track is None:
             xy0 = self.initial_position()
             if xy0 is not None:
@@ -749,8 +953,11 @@ class FollowerPerception:
                 ego_rate = Hx @ u_f
                 Z = np.array(z_list).reshape(-1, 4)
                 R = np.array(r_list).reshape(-1, 4, 4)
-                res = self.track.step(t, ego_rate, Z, R, [gr.n_tracks for gr in groups])
-                chosen, ok = res.chosen, res.ok
+                clutter = self.clutter_density(self.track.xy) if self.track.searching else None
+                res = self.track.step(
+                    t, ego_rate, Z, R, [gr.n_tracks for gr in groups], clutter=clutter
+                )
+                chosen, ok, ambiguous = res.chosen, res.ok, res.ambiguous
             xy = self.track.xy
             d = self.track.d
             lost = self.track.lost
@@ -775,4 +982,7 @@ class FollowerPerception:
             n_tracks=int(n),
             n_groups=len(groups),
             timings=timings,
+            searching=bool(self.track is not None and self.track.searching),
+            ambiguous=bool(ambiguous),
+            gap=float(self._gap),
         )

@@ -14,18 +14,32 @@ It never subscribes to the truth or to another robot's keys; :func:`run` receive
 names. From the scenario it uses its own entry, the world's camera/robot geometry and the start
 poses of itself and its leader (to initialise the leader track), nothing during the run.
 
-    omniform robot follower NAME SCENARIO --connect tcp/127.0.0.1:7447
+Blind gaps and restarts. Frames that stop coming for a while (a cut link, a stalled process) are
+bridged by the perception (the leader track is dead-reckoned across the gap, then re-acquired
+only if unambiguous). A follower process started with a checkpoint file (``--state PATH``)
+rewrites it atomically after every frame (its leader track, its last command); restarted in the
+same world run, its first frame (later than ``JOIN_AFTER`` s) finds the checkpoint and resumes
+the track across the time it was down. Without a usable checkpoint it *joins*: the scenario's
+start poses say nothing about now, so it waits for a leader that stands out (see
+``FollowerPerception.join``). A world run that starts again at tick 0 makes it start over from
+the start poses, checkpoint or not.
+
+    omniform robot follower NAME SCENARIO --connect tcp/127.0.0.1:7447 [--state PATH]
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
+import os
 import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -77,8 +91,26 @@ config does not have are skipped). Empty: the values measured with ``omniform ru
 ``reacquire = False``; see ``docs/paper-reproduction.md``)."""
 
 
+JOIN_AFTER = 1.0
+"""A process whose first frame is later than this (sim s) joins a run in progress: it resumes
+from its checkpoint, or starts without memory (``FollowerPerception.join``). Earlier, the
+scenario's start poses still hold (a lost first frame or two)."""
+
+STATE_FORMAT = "omniform-follower-state"
+STATE_VERSION = 1
+STATE_MAX_AGE_WALL = 120.0
+"""A checkpoint whose file was written longer ago than this (wall s) is stale (another run's)."""
+
+
 class FollowerError(ValueError):
     """The named robot is not a follower of the scenario."""
+
+
+def scenario_digest(scenario: Scenario) -> str:
+    """A short digest of the scenario's content (world and robots, not its file name): a
+    checkpoint is only resumed by the same scenario."""
+    text = repr((scenario.world, scenario.robots)).encode()
+    return hashlib.sha256(text).hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -243,6 +275,7 @@ class FollowerNode:
         perception_factory: PerceptionFactory | None = None,
         controller_factory: ControllerFactory | None = None,
         coast: float = DEFAULT_COAST,
+        state_path: Path | None = None,
     ) -> None:
         robot = scenario.robot(name)
         if robot.role != "follower":
@@ -262,6 +295,104 @@ class FollowerNode:
             raise FollowerError(f"coast={coast!r} must be a finite number of seconds >= 0")
         self.coast = coast
         self.last_ok_t: float | None = None
+        self.state_path = state_path
+        self._digest = scenario_digest(scenario)
+        self._first_frame = True
+        self._state_error_logged = False
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def _max_blind(self) -> float:
+        cfg = getattr(self.perception, "config", None)
+        return float(getattr(cfg, "max_blind", 10.0))
+
+    def load_checkpoint(self, frame: CameraFrame) -> tuple[dict[str, Any] | None, str]:
+        """The checkpoint's perception state if it may be resumed at ``frame``, else ``None``,
+        and why (a sentence for the log)."""
+        path = self.state_path
+        if path is None:
+            return None, "no checkpoint file configured"
+        try:
+            raw = json.loads(path.read_text(encoding="utf-8"))
+            age = time.time() - path.stat().st_mtime
+        except FileNotFoundError:
+            return None, f"no checkpoint at {path}"
+        except (OSError, ValueError) as exc:
+            return None, f"checkpoint {path} unreadable: {exc}"
+        if not isinstance(raw, dict):
+            return None, f"checkpoint {path} is not a JSON object"
+        if raw.get("format") != STATE_FORMAT or raw.get("version") != STATE_VERSION:
+            return None, f"checkpoint {path}: not a version {STATE_VERSION} follower state"
+        if raw.get("robot") != self.name or raw.get("scenario") != self._digest:
+            return None, f"checkpoint {path} belongs to another robot or scenario"
+        seq, t = raw.get("seq"), raw.get("t")
+        if not (isinstance(seq, int) and isinstance(t, int | float) and math.isfinite(t)):
+            return None, f"checkpoint {path}: bad seq/t"
+        if not seq < frame.seq or not 0.0 < frame.t - t <= self._max_blind():
+            return None, (
+                f"checkpoint {path} (tick {seq}, t {t:.2f} s) does not lead to this frame "
+                f"(tick {frame.seq}, t {frame.t:.2f} s, max_blind {self._max_blind():g} s)"
+            )
+        if age > STATE_MAX_AGE_WALL:
+            return None, f"checkpoint {path} is stale ({age:.0f} s old)"
+        state = raw.get("perception")
+        if not isinstance(state, dict) or not state:
+            return None, f"checkpoint {path} holds no leader track"
+        return state, f"resuming from checkpoint {path} (tick {seq}, {frame.t - t:.2f} s ago)"
+
+    def save_checkpoint(self, frame: CameraFrame) -> None:
+        """Rewrite the checkpoint atomically (write a temporary file, rename it over); a
+        failure is logged once and counted, never fatal."""
+        path = self.state_path
+        state_of = getattr(self.perception, "state", None)
+        if path is None or state_of is None:
+            return
+        doc = {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "robot": self.name,
+            "scenario": self._digest,
+            "seq": int(frame.seq),
+            "t": float(frame.t),
+            "perception": state_of(),
+        }
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(doc, allow_nan=False), encoding="utf-8")
+            os.replace(tmp, path)
+        except (OSError, ValueError) as exc:
+            self.stats.extra["state_errors"] = int(self.stats.extra.get("state_errors", 0)) + 1
+            if not self._state_error_logged:
+                self._state_error_logged = True
+                log.warning("%s: cannot write checkpoint %s: %s", self.name, path, exc)
+
+    def _start(self, frame: CameraFrame) -> None:
+        """This process' first frame: a run in progress is resumed from the checkpoint or
+        joined without memory; an early frame is the run's start (the scenario's poses)."""
+        if frame.t <= JOIN_AFTER:
+            return
+        state, why = self.load_checkpoint(frame)
+        restore = getattr(self.perception, "restore", None)
+        join = getattr(self.perception, "join", None)
+        if state is not None and restore is not None:
+            try:
+                restore(state)
+            except ValueError as exc:
+                why = f"checkpoint rejected: {exc}"
+            else:
+                self.stats.extra["resumed"] = 1
+                log.warning("%s: %s", self.name, why)
+                return
+        if join is not None:
+            join(frame.t)
+            self.stats.extra["joined"] = 1
+            log.warning(
+                "%s: joining a run in progress at t = %.2f s without memory (%s); waiting for "
+                "an unambiguous leader",
+                self.name,
+                frame.t,
+                why,
+            )
 
     def _may_coast(self, est: Any, xy: Any, d: Any, t: float) -> bool:
         """Whether a frame without a fresh gated measurement may still be served from the
@@ -336,6 +467,9 @@ class FollowerNode:
         perception = self.perception
         if perception is None:  # pragma: no cover - set above
             return None
+        if self._first_frame:
+            self._first_frame = False
+            self._start(frame)
         self.stats.handled += 1
         self.stats.extra["frames"] += 1
         dt = self.scenario.world.dt
@@ -359,6 +493,10 @@ class FollowerNode:
         perception_s = time.perf_counter() - t_p
 
         t_c = time.perf_counter()
+        if float(getattr(est, "gap", 0.0) or 0.0) > 0.0:
+            # a blind gap: the integral state belongs to before it
+            self.stats.extra["gaps"] = int(self.stats.extra.get("gaps", 0)) + 1
+            self.controller.reset()
         lost = bool(getattr(est, "lost", False))
         ok = bool(getattr(est, "ok", False)) and not lost
         xy = np.asarray(getattr(est, "xy", (math.nan, math.nan)), dtype=np.float64)
@@ -372,6 +510,9 @@ class FollowerNode:
         elif not ok and not self._may_coast(est, xy, d, frame.t):
             self.stats.extra["not_ok"] += 1
             v, omega, reason = 0.0, 0.0, "no fresh estimate"
+            if bool(getattr(est, "searching", False)):
+                ambiguous = bool(getattr(est, "ambiguous", False))
+                reason = "re-acquiring leader" + (" (ambiguous candidates)" if ambiguous else "")
         else:
             if ok:
                 self.last_ok_t = frame.t
@@ -384,7 +525,11 @@ class FollowerNode:
         stopped = v == 0.0 and omega == 0.0 and not ok
         if stopped:
             self.stats.stops += 1
+        sent = getattr(perception, "command_sent", None)
+        if sent is not None:
+            sent(frame.t, v, omega)
         control_s = time.perf_counter() - t_c
+        self.save_checkpoint(frame)
 
         cmd = CmdVel(robot=self.name, seq=frame.seq, t=frame.t, v=v, omega=omega)
         timings: dict[str, float] = {}
@@ -482,15 +627,19 @@ def serve(
     bounds: LoopBounds | None = None,
     coast: float = DEFAULT_COAST,
     perception: Mapping[str, str] | None = None,
+    state_path: Path | None = None,
 ) -> int:
     """Open a session from ``conf`` and run the follower ``name``; exit status.
-    ``perception``: ``PerceptionConfig`` overrides as strings."""
+    ``perception``: ``PerceptionConfig`` overrides as strings. ``state_path``: the follower's
+    checkpoint file (see :class:`FollowerNode`), ``None`` for none."""
     import cv2
     import zenoh
 
     cv2.setNumThreads(1)  # one process per robot is the parallelism (see deploy/supervisor.py)
     overrides = {**process_perception_defaults(), **(perception or {})}
-    node = FollowerNode(scenario, name, configured_perception(overrides), coast=coast)
+    node = FollowerNode(
+        scenario, name, configured_perception(overrides), coast=coast, state_path=state_path
+    )
     w = scenario.world
     # warm start: the camera the scenario describes (the first frame confirms or replaces it)
     node.prepare(CameraModel.for_image(w.xi, w.image_size[0], w.image_size[1], w.mount_height))
