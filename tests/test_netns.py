@@ -16,10 +16,13 @@ leader carry on; the link comes back: the follower's session reconnects by itsel
 re-acquires its leader and closes the gap. Measured: stop latency and re-acquisition times
 (printed).
 
-The leader is slow (0.1 m/s: 0.3 m further while the follower is blind). With the 0.3 m/s
-of the other scenarios (0.9 m) the follower reconnected and moved again, but its leader track,
-whose gate had grown over the blind 3 s, took the other follower for its leader (it held
-(r_d, alpha_d) on the wrong robot): perception has no re-identification after a long gap.
+The leader drives on at 0.3 m/s: 0.9 m further while the follower is blind, so that when the
+link returns the other follower is the nearer robot and the nearer one to the desired place.
+(Before the gap was bridged, the leader track, whose gate had grown over the blind seconds,
+took the other follower for its leader here.) The perception carries its leader track across
+the gap on the ground and re-acquires only an unambiguous candidate
+(``perception/deadreckon.py``, ``LeaderTrack.searching``); the test checks it is its own leader
+it follows again, never the other follower.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ PORT = 7447
 FOLLOWERS = ("left", "right")
 CUT_S = 3.0  # how long the link stays down (wall s): longer than the 2 s lease
 CUT_AT = 4.5  # sim s (realtime: wall s after the start); the formation is held from ~2.5 s
-SCHEDULE = [[0.0, 0.1, 0.0]]  # a slow leader: 0.3 m further while the link is down
+SCHEDULE = [[0.0, 0.3, 0.0]]  # 0.9 m further while the link is down
 DURATION = 22.0
 
 
@@ -178,11 +181,14 @@ class Tail:
         return c[-1] if c else -1
 
 
-def errors(sc: Scenario, row: dict[str, Row], follower: str) -> tuple[float, float]:
-    """(|bearing error| rad, |distance error| / desired) of ``follower`` in one tick."""
+def errors(
+    sc: Scenario, row: dict[str, Row], follower: str, leader: str | None = None
+) -> tuple[float, float]:
+    """(|bearing error| rad, |distance error| / desired) of ``follower`` in one tick, against
+    ``leader`` (default: the robot it follows)."""
     f = sc.robot(follower)
     fx, fy, fth = row[follower][:3]
-    lx, ly = row[str(f.follows)][:2]
+    lx, ly = row[leader if leader is not None else str(f.follows)][:2]
     dx, dy = lx - fx, ly - fy
     c, s = math.cos(fth), math.sin(fth)
     bx, by = c * dx + s * dy, -s * dx + c * dy
@@ -191,8 +197,10 @@ def errors(sc: Scenario, row: dict[str, Row], follower: str) -> tuple[float, flo
     return abs(e_b), abs(math.hypot(bx, by) - D) / D
 
 
-def in_formation(sc: Scenario, row: dict[str, Row], follower: str) -> bool:
-    e_b, e_d = errors(sc, row, follower)
+def in_formation(
+    sc: Scenario, row: dict[str, Row], follower: str, leader: str | None = None
+) -> bool:
+    e_b, e_d = errors(sc, row, follower, leader)
     return e_b < math.radians(5.0) and e_d < 0.08
 
 
@@ -219,8 +227,6 @@ def test_formation_across_namespaces_survives_a_cut_link(lab: Lab, tmp_path: Pat
     text = text.replace('encoding = "mono8"', 'encoding = "features"')
     text = text.replace('clock = "lockstep"', 'clock = "realtime"')
     text = text.replace("duration = 16.0", f"duration = {DURATION}")
-    # a slow leader (see the module docstring: a follower that was blind while its leader drove
-    # 0.9 m on locked onto the other follower when it came back)
     text = text.replace("schedule = [[0.0, 0.3, 0.0]]", f"schedule = {SCHEDULE}")
     assert f"schedule = {SCHEDULE}" in text
     scenario = tmp_path / "netns-two.toml"
@@ -321,6 +327,12 @@ def test_formation_across_namespaces_survives_a_cut_link(lab: Lab, tmp_path: Pat
         assert world.wait(60) == 0, world.output()
         for n, p in robots.items():
             assert p.wait(30) == 0, f"{n}\n{p.output()}"
+    # to the end it follows its own leader, never the other follower
+    tail.poll()
+    rest = [k for k in tail.complete() if k >= k_again][:-1]
+    assert len(rest) * dt > 3.0
+    assert np.mean([in_formation(sc, tail.rows[k], "left") for k in rest]) > 0.9
+    assert not any(in_formation(sc, tail.rows[k], "left", "right") for k in rest)
     stats = json.loads((out / "hosts" / "hub" / "out" / "world_stats.json").read_text())
     assert stats["collisions"] == [] and stats["exit_reason"] == "done"
     print("netns figures:", json.dumps({k: round(v, 3) for k, v in figures.items()}))
