@@ -20,20 +20,17 @@ from omniform.deploy.scenario import load_scenario
 from omniform.deploy.supervisor import Supervisor
 
 REPO = Path(__file__).resolve().parent.parent
-SCHEDULE = [[0.0, 0.1, 0.0], [4.5, 0.0, 0.0], [18.0, 0.1, 0.0]]
 KILL_AT = 4.0  # sim s
+DURATION = 16.0  # sim s
 
 
-def _short_two(tmp_path: Path, name: str, duration: float, schedule: object = None) -> Path:
-    """tests/data/short-two.toml as features frames, with another duration (and schedule)."""
+def _short_two(tmp_path: Path, name: str, duration: float, clock: str = "lockstep") -> Path:
+    """tests/data/short-two.toml as features frames, with another duration (and clock)."""
     text = (REPO / "tests" / "data" / "short-two.toml").read_text()
     text = text.replace('encoding = "mono8"', 'encoding = "features"')
-    if schedule is not None:
-        text = text.replace("schedule = [[0.0, 0.3, 0.0]]", f"schedule = {schedule}")
+    text = text.replace('clock = "lockstep"', f'clock = "{clock}"')
     text = text.replace("duration = 16.0", f"duration = {duration}")
-    assert f"duration = {duration}" in text
-    if schedule is not None:
-        assert f"schedule = {schedule}" in text
+    assert f"duration = {duration}" in text and f'clock = "{clock}"' in text
     path = tmp_path / name
     path.write_text(text, encoding="utf-8")
     return path
@@ -95,11 +92,12 @@ def _robot_pid(name: str, token: str) -> int:
 
 @pytest.mark.slow
 def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) -> None:
-    # the leader parks while the follower is restarted, then drives on: the new process knows
-    # only the start poses to initialise its leader track, and in lockstep the world runs on
-    # faster than real time without it: with a leader that drives on meanwhile, the new
-    # process has been seen to take the other follower for its leader (docs/deploy.md)
-    scenario = _short_two(tmp_path, "restart-two.toml", 26.0, SCHEDULE)
+    # realtime, as deployed: the leader drives on at 0.3 m/s while the follower is down (about
+    # 0.8 m in the ~2.7 s a restart takes). The restarted process resumes its leader track from
+    # its checkpoint (out/state/right.json) and bridges the time it was down. (In lockstep the
+    # world runs on faster than real time without it: many sim seconds pass, too many to
+    # bridge, and the restarted follower then stops rather than guess.)
+    scenario = _short_two(tmp_path, "restart-two.toml", DURATION, clock="realtime")
     sc = load_scenario(scenario)
     out = tmp_path / "out"
     tail = Tail(out / "trajectory.csv", sc.names)
@@ -146,24 +144,27 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
         rc = run.wait(150.0)
     tail.poll()  # the whole file now
     err = "\n".join(run.stderr)
-    print(f"restart figures: stopped {stop_wall:.2f} s, re-acquired {reacquire_wall:.2f} s "
-          f"wall after SIGKILL ({reacquire_sim:.2f} s sim after it stopped)")  # fmt: skip
-    assert "restarted right (attempt 1/2)" in err, run.output()
-    assert rc == 0, run.output()
-    # while it was gone the others carried on
     ticks = tail.complete()
     k_first = next(k for k in ticks if k > k_stop and tail.rows[k]["right"][5] == "ok")
+    blind = tail.t[k_first] - tail.t[k_stop]
+    print(f"restart figures: stopped {stop_wall:.2f} s, re-acquired {reacquire_wall:.2f} s "
+          f"wall after SIGKILL ({reacquire_sim:.2f} s sim after it stopped; commands again "
+          f"after {blind:.2f} s sim)")  # fmt: skip
+    assert "restarted right (attempt 1/2)" in err, run.output()
+    assert rc == 0, run.output()
+    log = (out / "logs" / "right.log").read_text(encoding="utf-8", errors="replace")
+    assert "resuming from checkpoint" in log, log[-3000:]
+    # while it was gone the others carried on, and the leader pulled away
     gone = [k for k in ticks if k_stop <= k < k_first]
     assert gone and all(tail.rows[k]["right"][3:5] == (0.0, 0.0) for k in gone)
     assert all(tail.rows[k]["left"][5] == "ok" for k in ticks if k_stop <= k < k_back)
-    # and it follows its leader again when the leader drives on, to the end
-    last = tail.complete()[-2]  # the final tick K has nothing applied
-    assert tail.t[last] > SCHEDULE[-1][0] + 5.0
-    lead = tail.rows[last]["leader"][0] - next(
-        tail.rows[k]["leader"][0] for k in ticks if tail.t[k] >= SCHEDULE[-1][0]
-    )
-    assert lead > 0.4, "the leader did not drive on"
-    assert in_formation(sc, tail.rows[last], "right")
+    lx0, lx1 = tail.rows[k_stop]["leader"][0], tail.rows[k_first]["leader"][0]
+    assert lx1 - lx0 > 0.3, "the leader should have driven on while the follower was down"
+    # from then on it follows its own leader, never the other follower, to the end
+    rest = [k for k in ticks if k >= k_back][:-1]
+    assert len(rest) * sc.world.dt > 3.0
+    assert np.mean([in_formation(sc, tail.rows[k], "right") for k in rest]) > 0.9
+    assert not any(in_formation(sc, tail.rows[k], "right", "left") for k in rest)
 
 
 def _world_pid(token: str) -> int:
