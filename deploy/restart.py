@@ -3,9 +3,10 @@
 A robot process that exits while the run goes on (a crash, a kill) is started again with the same
 command line after ``delay(attempt)`` seconds (``initial * factor**attempt``, capped at
 ``max_delay``), at most ``max_restarts`` times per robot; after that it stays dead and the run
-reports it. A restarted follower starts like a fresh one (its perception initialises its leader
-track from the scenario's start poses; the world stops waiting for it while its liveliness token is
-gone and waits again once the new process declares it). A crashed world is started again with
+reports it. A restarted follower gets the same command line, hence the same checkpoint file
+(``--state``): it resumes its leader track from where the dead process left it and bridges the
+time it was down (``robots/follower.py``); the world stops waiting for it while its liveliness
+token is gone and waits again once the new process declares it. A crashed world is started again with
 ``--resume``: it carries on from the last tick of its trajectory file (``deploy/resume.py``).
 
 :class:`Restarter` is the stateful part the launcher's supervision loop calls; the policy itself is
