@@ -40,9 +40,11 @@ REPO = Path(__file__).resolve().parent.parent
 CUT = 4.5  # s: the formation is held from about 2.5 s
 
 
-def _scenario(tmp_path: Path, duration: float, *, drop: str | None = None) -> Scenario:
+def _scenario(
+    tmp_path: Path, duration: float, *, drop: str | None = None, encoding: str = "features"
+) -> Scenario:
     text = (REPO / "tests" / "data" / "short-two.toml").read_text()
-    text = text.replace('encoding = "mono8"', 'encoding = "features"')
+    text = text.replace('encoding = "mono8"', f'encoding = "{encoding}"')
     text = text.replace('clock = "lockstep"', 'clock = "realtime"')
     text = text.replace("duration = 16.0", f"duration = {duration}")
     if drop is not None:  # leave one follower out
@@ -113,6 +115,19 @@ def test_a_follower_blind_for_3_s_reacquires_its_own_leader(tmp_path: Path) -> N
     assert run.nodes["left"].stats.extra["gaps"] == 1
     # the other follower never noticed
     assert all(run.in_formation(k, "right") for k in range(run.tick_at(3.0), sc.world.steps))
+
+
+def test_rendered_frames_too_a_follower_blind_for_3_s_reacquires_its_own_leader(
+    tmp_path: Path,
+) -> None:
+    # mono8: the KLT tracks start afresh after the gap (the old image is 3 s stale)
+    sc = _scenario(tmp_path, CUT + 3.0 + 4.0, encoding="mono8")
+    run = run_loop(sc, _nodes(sc), blind={"left": (CUT, CUT + 3.0)})
+    on = [_followed(run, "left", k) for k in _after(run, CUT + 3.0)]
+    assert "right" not in on and on.count("leader") > 0.7 * len(on)
+    back = next(k for k in _after(run, CUT + 3.0) if run.in_formation(k, "left"))
+    assert run.t(back) - (CUT + 3.0) < 3.0
+    assert run.in_formation(sc.world.steps - 1, "left")
 
 
 def test_a_follower_blind_too_long_stops_rather_than_follow_another_robot(
