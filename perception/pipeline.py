@@ -95,7 +95,11 @@ class PerceptionConfig:
         accel_noise: process noise of the leader track: relative acceleration (m/s^2, 1 sigma),
             mapped to calibrated units through G of (8) at the expected leader position.
         init_d_std: initial uncertainty of the leader's relative velocity (m/s), mapped alike.
-        reacquire: after a loss, re-initialise on the group nearest the desired position.
+        reacquire: after a loss, search again (as :meth:`FollowerPerception.join` does): a wide
+            prior at the desired position, taking a candidate only when it stands out from the
+            formation's other robots (it used to take the group nearest the desired position,
+            which re-initialised paper-line's follower2 on the wrong robot). Off by default: a
+            lost leader stays lost, and the robot stopped.
         self_mask_margin_px: margin added to the disc that masks the robot's own body.
         velocity_frames: L, the last frames over which image velocities and u_f are taken
             (u_f is estimated for each of the L - 1 steps; the reported u_f is the last one).
@@ -717,13 +721,17 @@ class FollowerPerception:
         the desired formation position with a wide prior (``join_std``) and searches: it takes
         its leader only when one candidate stands out (alone in view, in practice)."""
         self.reset()
+        self.track = self._wide_prior(t)
+        self._t_first = float(t)
+
+    def _wide_prior(self, t: float) -> LeaderTrack:
+        """A searching track at the desired formation position, ``join_std`` wide."""
         want = polar_to_cartesian(np.array([self.robot.r_d, self.robot.alpha_d]))
         track = LeaderTrack(want, t, self.params)
         sd = self.config.join_std
         sv = 10.0 * self.params.init_d_std
         track.set_state(want, np.zeros(2), np.diag([sd * sd] * 2 + [sv * sv] * 2), t)
-        self.track = track
-        self._t_first = float(t)
+        return track
 
     # ------------------------------------------------------------------------------------------
     def process_image(self, image: NDArray[np.uint8], t: float) -> LeaderEstimate:
@@ -933,10 +941,8 @@ class FollowerPerception:
                 want = polar_to_cartesian(np.array([self.robot.r_d, self.robot.alpha_d]))
                 k0 = int(np.argmin([np.linalg.norm(gr.reference - want) for gr in groups]))
                 self.track = LeaderTrack(groups[k0].reference, t, self.params, groups[k0].d)
-        if self.track is not None and self.track.lost and cfg.reacquire and groups:
-            want = polar_to_cartesian(np.array([self.robot.r_d, self.robot.alpha_d]))
-            k0 = int(np.argmin([np.linalg.norm(gr.reference - want) for gr in groups]))
-            self.track.reset(groups[k0].reference, t, groups[k0].d)
+        if self.track is not None and self.track.lost and cfg.reacquire:
+            self.track = self._wide_prior(t)
         if self.track is not None:
             static = (
                 F >= 2

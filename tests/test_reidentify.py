@@ -58,8 +58,10 @@ def _scenario(
     return load_scenario(path)
 
 
-def _nodes(sc: Scenario, state_dir: Path | None = None) -> Callable[[str], FollowerNode]:
-    factory = configured_perception({})
+def _nodes(
+    sc: Scenario, state_dir: Path | None = None, perception: dict[str, str] | None = None
+) -> Callable[[str], FollowerNode]:
+    factory = configured_perception(perception or {})
 
     def make(name: str) -> FollowerNode:
         path = None if state_dir is None else state_dir / f"{name}.json"
@@ -271,3 +273,23 @@ def test_a_checkpoint_that_cannot_be_written_is_counted_not_fatal(tmp_path: Path
     for k in range(3):
         assert node.on_frame(source(poses, 1, k, k * sc.world.dt)) is not None
     assert node.stats.extra["state_errors"] == 3
+
+
+def test_reacquire_searches_again_and_takes_only_a_leader_that_stands_out(
+    tmp_path: Path,
+) -> None:
+    # blind longer than max_blind (10 s): the leader is lost; with reacquire the track searches
+    # again from a wide prior at the desired place
+    def lost_then(sc: Scenario) -> LoopRun:
+        make = _nodes(sc, perception={"reacquire": "true"})
+        return run_loop(sc, make, blind={"left": (CUT, CUT + 11.0)})
+
+    alone = lost_then(_scenario(tmp_path, CUT + 11.0 + 6.0, drop="right"))
+    back = next(k for k in _after(alone, CUT + 11.0) if alone.in_formation(k, "left"))
+    assert alone.t(back) - (CUT + 11.0) < 5.0
+    assert alone.in_formation(alone.scenario.world.steps - 1, "left")
+    # with the other follower in view it cannot tell them apart: it stays stopped
+    both = lost_then(_scenario(tmp_path, CUT + 11.0 + 4.0))
+    after = list(_after(both, CUT + 11.0))
+    assert all(_followed(both, "left", k) is None for k in after)
+    assert np.all(both.applied[after[0] : after[-1], both.scenario.names.index("left")] == 0.0)
