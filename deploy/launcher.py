@@ -52,6 +52,8 @@ __all__ = [
     "clear_previous_run",
     "configure",
     "launch",
+    "rejoin_wait_for",
+    "resume_argv",
     "robot_argv",
     "run_cli",
     "state_file",
@@ -330,9 +332,17 @@ class Progress:
             self.stream.flush()
 
 
-def world_argv(scenario_file: str, endpoint: str, out: Path, startup_timeout: float) -> list[str]:
+def world_argv(
+    scenario_file: str,
+    endpoint: str,
+    out: Path,
+    startup_timeout: float,
+    rejoin_wait: float = 0.0,
+) -> list[str]:
     """The world process' command line (it writes ``out/trajectory.csv`` and
-    ``out/world_stats.json``; it waits up to ``startup_timeout`` s for the robots)."""
+    ``out/world_stats.json``; it waits up to ``startup_timeout`` s for the robots; with
+    ``rejoin_wait > 0`` a lockstep world holds sim time that long for a lost robot)."""
+    extra = ["--rejoin-wait", f"{rejoin_wait:g}"] if rejoin_wait > 0 else []
     return omniform_argv(
         "world",
         scenario_file,
@@ -342,7 +352,34 @@ def world_argv(scenario_file: str, endpoint: str, out: Path, startup_timeout: fl
         str(out),
         "--startup-timeout",
         f"{startup_timeout:g}",
+        *extra,
     )
+
+
+def resume_argv(argv: Sequence[str]) -> list[str]:
+    """The command line of a crashed world started again by the restart policy: its own (so
+    with the same ``--rejoin-wait``) plus ``--resume`` (once)."""
+    return list(argv) if "--resume" in argv else [*argv, "--resume"]
+
+
+REJOIN_MARGIN = 20.0
+"""Wall seconds a restarted robot process gets, beyond the restart delay, to declare its
+liveliness again (it needs 2-3 s to start; a loaded machine more)."""
+
+REJOIN_CAP = 25.0
+"""Longest world hold the launcher asks for. While the world holds it publishes nothing, and a
+robot process gives up after ``--idle-timeout`` s without a message (30 s by default,
+``robots/cli.py``, ``LoopBounds.idle_timeout``): the hold must stay below that with a margin, or
+the leader and the other followers would leave while the world waits for the restarted one."""
+
+
+def rejoin_wait_for(clock: str, restart: RestartPolicy | None) -> float:
+    """The world's ``--rejoin-wait`` for a run: 0 unless the restart policy restarts robots and
+    the clock is lockstep (a realtime world cannot hold time); then the first restart's delay
+    plus :data:`REJOIN_MARGIN`, at most :data:`REJOIN_CAP` (below the robots' idle timeout)."""
+    if clock != "lockstep" or restart is None or restart.max_restarts <= 0:
+        return 0.0
+    return min(restart.delay(0) + REJOIN_MARGIN, REJOIN_CAP)
 
 
 STATE_DIR = "state"
@@ -448,7 +485,10 @@ def launch(
         # the world first: it waits (bounded) for every robot's token and camera subscription,
         # and its session is long established when the robots arrive (a publisher declared
         # milliseconds before tick 0 has been seen to lose that tick's frame)
-        world = sup.spawn("world", world_argv(source, endpoint, out, startup_timeout))
+        # with restarts, a lockstep world holds sim time while a dead robot is started again; a
+        # world restarted below keeps this argv (plus --resume), so it holds the same way
+        rejoin = rejoin_wait_for(sc.world.clock, restart)
+        world = sup.spawn("world", world_argv(source, endpoint, out, startup_timeout, rejoin))
         for r in sc.robots:
             argv = robot_argv(r.role, r.name, source, endpoint, follower_args, state_dir)
             robots.append(sup.spawn(r.name, argv))
@@ -475,8 +515,7 @@ def launch(
                     break
                 # -- restart policy (deploy/restart.py): a crashed world resumes from its file
                 n_events = len(restarter.events)
-                resume = world.argv if "--resume" in world.argv else [*world.argv, "--resume"]
-                kept = restarter.check(world, argv=resume)
+                kept = restarter.check(world, argv=resume_argv(world.argv))
                 res.problems += [str(ev) for ev in restarter.events[n_events:]]
                 if kept is None:
                     break

@@ -27,6 +27,16 @@ Clocks:
   answered), at gaps that double, at most ``max_resends`` times per tick, counted in
   ``world_stats.json`` (``frames_resent``, ``clocks_resent``, ``robots.<name>.resent``).
   Deterministic: same scenario, same answers, same file, whatever was lost and re-sent.
+  With ``rejoin_wait > 0`` (``--rejoin-wait``; ``omniform run --restarts`` sets it) the world
+  also *holds sim time* for a robot that was alive earlier in the run and has lost its token
+  (it died, or was cut off) while not halted: before publishing the next tick it waits, without
+  ticking, until the token is back, at most ``rejoin_wait`` wall seconds from when it noticed the
+  loss (:func:`await_rejoin`). Back in time: it carries on with the next tick (the restarted
+  process may miss that first tick, as any robot can). Not back: it logs a warning once and runs
+  on without waiting for that robot (as with ``rejoin_wait = 0``) until it has come back and been
+  lost again. Each hold is listed in ``world_stats.json`` (``rejoin_waits``: ``[robot, tick,
+  wall s held, came back]``). Nothing is published while the world holds, so keep the value
+  below the robots' ``--idle-timeout`` (30 s by default), or the robots still running give up.
 * ``realtime``: the world steps on the wall clock (tick ``k`` at ``start + k dt``) with the latest
   command of each robot; a command older than the watchdog (``watchdog`` sim seconds, the
   scenario's by default) is a stop (``stale``). Its age is counted in sim time from the tick it
@@ -34,6 +44,7 @@ Clocks:
   tick ``j`` is stale once ``(k - j) dt > watchdog``. Sim time never runs ahead of the wall clock
   (a world that falls behind catches up without sleeping), so a command is never used longer in
   wall time than it would be in a real robot, and the watchdog holds during catch-up too.
+  ``rejoin_wait`` has no effect: a realtime world cannot hold time.
 
 Before tick 0 it waits (at most ``startup_timeout`` s) for every robot's liveliness token (and for
 each live follower's camera subscription to be matched), then starts anyway with whoever is
@@ -88,6 +99,7 @@ __all__ = [
     "FrameSource",
     "RobotCounters",
     "WorldStats",
+    "await_rejoin",
     "await_tick",
     "configure",
     "main",
@@ -213,7 +225,9 @@ class RobotCounters:
 @dataclass
 class WorldStats:
     """What ``DIR/world_stats.json`` holds (``resend_log``: the first
-    :data:`RESEND_LOG_MAX` re-sends as ``(tick, robot, wall s after the tick's publication)``)."""
+    :data:`RESEND_LOG_MAX` re-sends as ``(tick, robot, wall s after the tick's publication)``;
+    ``rejoin_waits``: every lockstep hold for a lost robot as ``(robot, tick held before, wall s
+    held, came back)``; ``rejoin_wait``: the bound in effect, 0 in realtime)."""
 
     scenario: str = ""
     clock: str = "lockstep"
@@ -234,6 +248,8 @@ class WorldStats:
     resend_after: float = 0.0
     max_resends: int = 0
     resend_log: list[tuple[int, str, float]] = field(default_factory=list)
+    rejoin_wait: float = 0.0
+    rejoin_waits: list[tuple[str, int, float, bool]] = field(default_factory=list)
     overruns: int = 0
     malformed_unknown_robot: int = 0
     robots: dict[str, RobotCounters] = field(default_factory=dict)
@@ -259,6 +275,9 @@ class Inbox:
         self.cond = threading.Condition()
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
+        # liveliness PUTs seen per robot: a robot given up on is waited for again only after a
+        # new arrival (it came back, then was lost again)
+        self.arrivals = dict.fromkeys(names, 0)
         self.waiting_tick = -1
         self.answers: dict[str, CmdVel] = {}
         # the robots the current tick waits for (not halted); only their old answers are late
@@ -313,6 +332,7 @@ class Inbox:
             if put:
                 self.alive.add(name)
                 self.ever_alive.add(name)
+                self.arrivals[name] = self.arrivals.get(name, 0) + 1
             else:
                 self.alive.discard(name)
             self.cond.notify_all()
@@ -416,6 +436,68 @@ def await_tick(
     return made
 
 
+REJOIN_POLL = 0.05
+"""Longest single wait (s) while holding for a lost robot (a stop request is seen this fast)."""
+
+
+def await_rejoin(
+    inbox: Inbox,
+    expect: set[str],
+    tick: int,
+    wait: float,
+    given_up: dict[str, int],
+    stop: threading.Event,
+) -> list[tuple[str, int, float, bool]]:
+    """Lockstep hold before publishing ``tick``: wait (at most ``wait`` wall seconds from now,
+    when the loss is noticed) until every robot of ``expect`` that was alive earlier in the run
+    and has lost its liveliness token has it again. Robots of ``given_up`` (name -> its
+    ``inbox.arrivals`` count when the world gave up on it) are not waited for until they have
+    arrived again; the ones that do not come back in time are added to it (warned once).
+    Returns one ``(robot, tick, wall s waited, came back)`` per robot waited for (none when
+    ``wait <= 0`` or nobody is lost). Ends early, the robots still missing not given up on, when
+    ``stop`` is set."""
+    if wait <= 0.0:
+        return []
+    with inbox.cond:
+        for n in [n for n, seen in given_up.items() if inbox.arrivals.get(n, 0) != seen]:
+            del given_up[n]  # it came back since: wait for it again when it is lost again
+        lost = sorted(
+            n
+            for n in expect
+            if n in inbox.ever_alive and n not in inbox.alive and n not in given_up
+        )
+    if not lost:
+        return []
+    t0 = time.monotonic()
+    log.warning(
+        "tick %d: %s lost: holding sim time for up to %.1f s until it is back",
+        tick, ", ".join(lost), wait,
+    )  # fmt: skip
+    deadline = t0 + wait
+    back: dict[str, float] = {}
+    with inbox.cond:
+        while not stop.is_set():
+            now = time.monotonic()
+            back.update({n: now - t0 for n in lost if n not in back and n in inbox.alive})
+            left = deadline - now
+            if len(back) == len(lost) or left <= 0.0:
+                break
+            inbox.cond.wait(min(left, REJOIN_POLL))
+        arrivals = dict(inbox.arrivals)
+    waited = time.monotonic() - t0
+    out: list[tuple[str, int, float, bool]] = []
+    for n in lost:
+        if n in back:
+            log.info("%s is back after %.2f s", n, back[n])
+            out.append((n, tick, round(back[n], 3), True))
+            continue
+        if not stop.is_set():
+            given_up[n] = arrivals.get(n, 0)
+            log.warning("%s did not come back within %.1f s: running on without it", n, wait)
+        out.append((n, tick, round(waited, 3), False))
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # the run
 
@@ -491,6 +573,7 @@ def run(
     resume: ResumePoint | None = None,
     resend_after: float | None = None,
     max_resends: int = DEFAULT_MAX_RESENDS,
+    rejoin_wait: float = 0.0,
 ) -> WorldStats:
     """Run the world of ``scenario`` on an open zenoh ``session`` (see the module docstring).
 
@@ -515,6 +598,10 @@ def run(
             gaps double, at most ``max_resends`` per tick; the tick still ends at
             ``lockstep_timeout``.
         max_resends: re-sends per tick at most (>= 0).
+        rejoin_wait: lockstep: wall seconds to hold sim time (publish no tick) for a robot that
+            was alive earlier in the run, is not halted and has lost its liveliness token,
+            counted from when the world notices the loss at a tick boundary (:func:`await_rejoin`);
+            0 (default) does not wait. No effect in realtime (it cannot hold time). Finite, >= 0.
     """
     import zenoh
 
@@ -531,6 +618,11 @@ def run(
     resend_s = min(DEFAULT_RESEND_AFTER, lock_to / 4) if resend_after is None else resend_after
     if not (math.isfinite(resend_s) and resend_s >= 0 and max_resends >= 0):
         raise ValueError("resend_after and max_resends must be >= 0")
+    if not (math.isfinite(rejoin_wait) and rejoin_wait >= 0):
+        raise ValueError(f"rejoin_wait={rejoin_wait} must be finite and >= 0")
+    rejoin_s = float(rejoin_wait) if clock == "lockstep" else 0.0
+    if rejoin_wait > 0 and clock != "lockstep":
+        log.info("rejoin_wait has no effect with the %s clock (it cannot hold time)", clock)
     schedule = resend_times(resend_s, int(max_resends), lock_to)
     stop = stop if stop is not None else threading.Event()
     frame_of = frames if frames is not None else make_frame_source(scenario)
@@ -552,6 +644,7 @@ def run(
         trajectory=str(out / TRAJECTORY_FILE),
         resend_after=resend_s,
         max_resends=int(max_resends),
+        rejoin_wait=rejoin_s,
     )
     inbox = Inbox(names, lockstep=clock == "lockstep")
 
@@ -656,11 +749,17 @@ def run(
         if resume is not None:
             resume.replay(writer)
         warned_missed: set[str] = set()
+        given_up: dict[str, int] = {}  # lost robots not waited for any more (see await_rejoin)
         t0 = time.monotonic()
         try:
             k = k_start
             while k < n_ticks and not stop.is_set():
                 expect = waited_for()
+                if rejoin_s > 0:
+                    # hold sim time (no tick published) for a lost robot to come back
+                    stats.rejoin_waits += await_rejoin(inbox, expect, k, rejoin_s, given_up, stop)
+                    if stop.is_set():
+                        break
                 inbox.begin_tick(k, expect)
                 publish_tick(k)
                 if clock == "lockstep":
@@ -763,6 +862,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help=f"lockstep: re-sends per tick at most (default {DEFAULT_MAX_RESENDS})",
     )
     parser.add_argument(
+        "--rejoin-wait",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="lockstep: hold sim time up to S wall s for a robot that lost its liveliness "
+        "(died, cut off) to come back (default 0: run on without it); no effect in realtime; "
+        "keep it below the robots' --idle-timeout (nothing is published while holding)",
+    )
+    parser.add_argument(
         "--encoding", choices=("mono8", "features"), default=None, help="frames (default scenario)"
     )
     parser.add_argument(
@@ -794,7 +902,7 @@ def run_cli(args: argparse.Namespace) -> int:
 
         scenario = replace(scenario, world=replace(scenario.world, encoding=args.encoding))
     clock = args.clock or scenario.world.clock
-    for name in ("startup_timeout", "lockstep_timeout", "watchdog", "resend_after"):
+    for name in ("startup_timeout", "lockstep_timeout", "watchdog", "resend_after", "rejoin_wait"):
         val = getattr(args, name)
         if val is not None and not (math.isfinite(val) and val >= 0):
             print(f"omniform world: --{name.replace('_', '-')} must be >= 0", file=sys.stderr)
@@ -850,6 +958,7 @@ def run_cli(args: argparse.Namespace) -> int:
             resume=resume,
             resend_after=args.resend_after,
             max_resends=args.max_resends,
+            rejoin_wait=args.rejoin_wait,
         )
     finally:
         session.close()
