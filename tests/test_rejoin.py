@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -17,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from procs import Proc, ProcGroup, free_ports, omniform_cmd
+from test_netns import Tail, in_formation
+from test_restart import _robot_pid, _short_two
 from test_world_node import write_scenario
 from test_world_process import STARTUP, spawn_robot, spawn_world, unique
 
@@ -178,6 +181,75 @@ def test_world_runs_on_without_a_robot_that_does_not_come_back(
     assert set(src[tick:]) == {"missed"}  # stopped, not waited for, to the end
     np.testing.assert_array_equal(tr.commands[f, tick:n_ticks], 0.0)
     assert set(tr.sources[tr.index("leader"), :n_ticks]) == {"ok"}
+
+
+@pytest.mark.slow
+def test_run_with_restarts_holds_lockstep_time_and_the_follower_reacquires(
+    tmp_path: Path,
+) -> None:
+    # the whole stack as `omniform run --restarts 2` starts it, lockstep (features frames): the
+    # world holds sim time while the SIGKILLed follower is restarted, so the leader has not
+    # moved on when the new process resumes from its checkpoint and re-acquires it
+    kill_at = 4.0
+    scenario = _short_two(tmp_path, "rejoin-two.toml", 12.0)
+    sc = load_scenario(scenario)
+    out = tmp_path / "out"
+    tail = Tail(out / "trajectory.csv", sc.names)
+    cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
+    with ProcGroup() as g:
+        run = g.spawn(cmd, name="run")
+        deadline = time.monotonic() + 240.0
+        while time.monotonic() < deadline:
+            tail.poll()
+            k = tail.last()
+            if k >= 0 and tail.t[k] >= kill_at:
+                break
+            assert run.returncode is None, run.output()
+            time.sleep(0.02)
+        k_kill = tail.last()
+        assert all(in_formation(sc, tail.rows[k_kill], f) for f in ("left", "right"))
+        os.kill(_robot_pid("right", str(scenario)), signal.SIGKILL)
+        t_kill = time.monotonic()
+        k_back = None
+        while time.monotonic() < deadline and run.returncode is None and k_back is None:
+            tail.poll()
+            k_back = next(
+                (k for k in tail.complete() if k > k_kill + 2
+                 and tail.rows[k]["right"][5] == "ok"
+                 and in_formation(sc, tail.rows[k], "right")),
+                None,
+            )  # fmt: skip
+            time.sleep(0.02)
+        assert k_back is not None, "the restarted follower never re-acquired its leader"
+        back_wall = tail.seen_at[k_back] - t_kill
+        rc = run.wait(240.0)
+    tail.poll()
+    assert rc == 0, run.output()
+    assert "restarted right (attempt 1/2)" in "\n".join(run.stderr), run.output()
+    stats = json.loads((out / "world_stats.json").read_text())
+    assert stats["rejoin_wait"] == pytest.approx(0.5 + 20.0)
+    waits = [w for w in stats["rejoin_waits"] if w[0] == "right"]
+    assert len(waits) == 1 and waits[0][3], stats["rejoin_waits"]
+    held = waits[0][2]
+    ticks = tail.complete()
+    k_stop = next(k for k in ticks if k > k_kill and tail.rows[k]["right"][5] != "ok")
+    k_first = next(k for k in ticks if k > k_stop and tail.rows[k]["right"][5] == "ok")
+    blind = tail.t[k_first] - tail.t[k_stop]
+    log = (out / "logs" / "right.log").read_text(encoding="utf-8", errors="replace")
+    print(
+        f"rejoin figures: world held {held:.2f} s wall; the follower missed "
+        f"{k_first - k_stop} ticks ({blind:.2f} s sim); in formation again "
+        f"{tail.t[k_back] - tail.t[k_stop]:.2f} s sim, {back_wall:.2f} s wall after SIGKILL"
+    )
+    assert "resuming from checkpoint" in log, log[-3000:]
+    assert 0.5 <= held < 20.5
+    assert blind <= 4 * sc.world.dt + 1e-9  # sim time stood still while it was down
+    lx0, lx1 = tail.rows[k_stop]["leader"][0], tail.rows[k_first]["leader"][0]
+    assert lx1 - lx0 <= 4 * sc.world.dt * 0.3 + 1e-6  # the leader waited too
+    rest = [k for k in ticks if k >= k_back][:-1]
+    assert len(rest) * sc.world.dt > 3.0
+    assert np.mean([in_formation(sc, tail.rows[k], "right") for k in rest]) > 0.9
+    assert not any(in_formation(sc, tail.rows[k], "right", "left") for k in rest)
 
 
 # ----------------------------------------------------------------------------------------------
