@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hst
 
 from omniform.deploy.scenario import Scenario, load_scenario
 from omniform.perception import camera as cm
@@ -250,6 +252,23 @@ def test_ego_over_gap_follows_the_watchdog(tmp_path: Path) -> None:
         np.testing.assert_allclose(perc.ego_over_gap(2.0, 1.0)[:, 1:], 0.0)
         perc.command_sent(2.0 - dt, 0.4, -0.3)  # the previous tick's: still applied
         np.testing.assert_allclose(perc.ego_over_gap(2.0, 1.0)[0, 1:], [0.4, -0.3])
+
+
+@given(T=hst.floats(-5.0, 60.0), v=hst.floats(-1.5, 1.5), om=hst.floats(-3.0, 3.0))
+@settings(max_examples=60)
+def test_ego_over_gap_segments_cover_the_gap(
+    short_two: Scenario, T: float, v: float, om: float
+) -> None:
+    """Any gap: two segments, durations >= 0 summing to max(T, 0), the command for at most the
+    world's hold (one tick in lockstep), standing after it."""
+    perc = FollowerPerception.from_scenario(short_two, "left")
+    perc.command_sent(3.0, v, om)
+    ego = perc.ego_over_gap(3.0, T)
+    assert ego.shape == (2, 3) and np.all(ego[:, 0] >= 0.0)
+    assert float(ego[:, 0].sum()) == pytest.approx(max(T, 0.0), abs=1e-12)
+    assert ego[0, 0] == pytest.approx(min(max(T, 0.0), short_two.world.dt))
+    np.testing.assert_array_equal(ego[0, 1:], [v, om])
+    np.testing.assert_array_equal(ego[1, 1:], [0.0, 0.0])
 
 
 # ----------------------------------------------------------------------------- checkpoints
