@@ -115,6 +115,7 @@ def test_world_holds_sim_time_until_a_killed_robot_is_back(
     assert stats["rejoin_wait"] == 20.0
     assert len(stats["rejoin_waits"]) == 1, stats["rejoin_waits"]
     robot, tick, waited, came_back = stats["rejoin_waits"][0]
+    print(f"rejoin figures (scripted): held {waited:.2f} s wall until the new process was up")
     assert (robot, tick, came_back) == ("f1", held_at + 1, True)
     # it held from before the 1 s window until the new process' token came, never past it
     assert 1.0 <= waited <= min(held_s + 1.0, 20.0)
@@ -168,6 +169,7 @@ def test_world_runs_on_without_a_robot_that_does_not_come_back(
     assert stats["exit_reason"] == "done" and stats["ticks"] == n_ticks
     assert len(stats["rejoin_waits"]) == 1, stats["rejoin_waits"]  # never waited for again
     robot, tick, waited, came_back = stats["rejoin_waits"][0]
+    print(f"rejoin figures (not back): held {waited:.2f} s (the file stood still {gap:.2f} s)")
     assert (robot, came_back) == ("f1", False)
     assert 20 < tick < n_ticks
     assert 1.0 <= waited <= 3.0
