@@ -293,7 +293,7 @@ class FollowerPerception:
             raise PerceptionError(f"config.method={cfg.method!r} must be one of {METHODS}")
         if int(cfg.window) != cfg.window or cfg.window < 2:
             raise PerceptionError(f"config.window={cfg.window!r} must be an integer >= 2")
-        for name in ("max_frame_gap", "max_blind", "join_std"):
+        for name in ("max_frame_gap", "max_blind", "join_std", "ambiguity_margin"):
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise PerceptionError(f"config.{name}={v!r} must be finite and > 0")
@@ -603,7 +603,7 @@ class FollowerPerception:
         try:
             p = ground_of(xy, self.camera.xi, self.ref_depth)
         except DeadReckonError:
-            return c
+            return math.inf  # a track at or above the horizon: no candidate can be judged
         det = abs(float(np.linalg.det(image_jacobian(p, self.camera.xi, self.ref_depth))))
         return c / det if det > 0.0 else c
 
@@ -634,7 +634,7 @@ class FollowerPerception:
         self._gap = 0.0
         t_last = self._t_last
         cfg = self.config
-        if t_last is None or not math.isfinite(t) or t - t_last <= cfg.max_frame_gap:
+        if t_last is None or not math.isfinite(t) or t - t_last <= cfg.max_frame_gap + 1e-9:
             return
         T = float(t - t_last)
         self._gap = T
@@ -702,12 +702,18 @@ class FollowerPerception:
         if cmd is not None:
             c = arr("last_cmd", (3,))
             last_cmd = (float(c[0]), float(c[1]), float(c[2]))
+        flags = {}
+        for name in ("lost", "searching"):
+            val = state.get(name, False)
+            if not isinstance(val, bool):
+                raise PerceptionError(f"state field {name!r}: true or false expected")
+            flags[name] = val
         track = LeaderTrack(xy, t, self.params, d)
         try:
-            track.set_state(xy, d, P, t, search=bool(state.get("searching", False)))
+            track.set_state(xy, d, P, t, search=flags["searching"])
         except TrackError as exc:
             raise PerceptionError(f"state field 'P': {exc}") from exc
-        if bool(state.get("lost", False)):
+        if flags["lost"]:
             track.lose()
         self.reset()
         self.track = track
@@ -959,10 +965,15 @@ class FollowerPerception:
                 ego_rate = Hx @ u_f
                 Z = np.array(z_list).reshape(-1, 4)
                 R = np.array(r_list).reshape(-1, 4, 4)
-                clutter = self.clutter_density(self.track.xy) if self.track.searching else None
-                res = self.track.step(
-                    t, ego_rate, Z, R, [gr.n_tracks for gr in groups], clutter=clutter
-                )
+                clutter = None
+                if self.track.searching:
+                    clutter = self.clutter_density(self.track.xy)
+                    if F < min(cfg.velocity_frames, cfg.window + 1):
+                        # a fresh window (after a gap): its reference points and d are poor;
+                        # judge candidates once it spans the L frames velocities are taken over
+                        Z, R = Z[:0], R[:0]
+                weight = [gr.n_tracks for gr in groups][: len(Z)]
+                res = self.track.step(t, ego_rate, Z, R, weight, clutter=clutter)
                 chosen, ok, ambiguous = res.chosen, res.ok, res.ambiguous
             xy = self.track.xy
             d = self.track.d

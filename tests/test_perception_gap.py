@@ -486,5 +486,5 @@ def test_clutter_density_in_the_image(short_two: Scenario) -> None:
             J[:, k] = (a - b) / (2 * h)
         ci = perc.clutter_density(xy)
         assert ci == pytest.approx(c / abs(np.linalg.det(J)), rel=1e-6)
-    # at or above the horizon (xi = 1: r >= 1) there is no ground: the ground figure is returned
-    assert perc.clutter_density(np.array([1.2, 0.0])) == c
+    # at or above the horizon (xi = 1: r >= 1) there is no ground: no candidate can be judged
+    assert perc.clutter_density(np.array([1.2, 0.0])) == math.inf
