@@ -17,12 +17,12 @@ poses of itself and its leader (to initialise the leader track), nothing during 
 Blind gaps and restarts. Frames that stop coming for a while (a cut link, a stalled process) are
 bridged by the perception (the leader track is dead-reckoned across the gap, then re-acquired
 only if unambiguous). A follower process started with a checkpoint file (``--state PATH``)
-rewrites it atomically after every frame (its leader track, its last command); restarted in the
-same world run, its first frame (later than ``JOIN_AFTER`` s) finds the checkpoint and resumes
-the track across the time it was down. Without a usable checkpoint it *joins*: the scenario's
-start poses say nothing about now, so it waits for a leader that stands out (see
-``FollowerPerception.join``). A world run that starts again at tick 0 makes it start over from
-the start poses, checkpoint or not.
+rewrites it atomically once each frame's command is out (its leader track, its last command).
+Restarted in the same world run, its first frame (later than ``JOIN_AFTER`` s) finds the
+checkpoint and resumes the track across the time it was down. Without a usable checkpoint it
+*joins*: the scenario's start poses say nothing about now, so it waits for a leader that stands
+out (see ``FollowerPerception.join``). A world run that starts again at tick 0 makes it start
+over from the start poses, checkpoint or not.
 
     omniform robot follower NAME SCENARIO --connect tcp/127.0.0.1:7447 [--state PATH]
 """
@@ -299,6 +299,7 @@ class FollowerNode:
         self._digest = scenario_digest(scenario)
         self._first_frame = True
         self._state_error_logged = False
+        self._checkpoint_due: CameraFrame | None = None
 
     # -- checkpoints ----------------------------------------------------------------------------
     def _max_blind(self) -> float:
@@ -365,6 +366,14 @@ class FollowerNode:
             if not self._state_error_logged:
                 self._state_error_logged = True
                 log.warning("%s: cannot write checkpoint %s: %s", self.name, path, exc)
+
+    def flush_checkpoint(self) -> None:
+        """Write the checkpoint of the last handled frame, if not yet written: the process
+        calls it once the frame's command is published (the write, ~0.1 ms and up to a few ms
+        on a busy disk, stays off the frame -> command path)."""
+        frame, self._checkpoint_due = self._checkpoint_due, None
+        if frame is not None:
+            self.save_checkpoint(frame)
 
     def _start(self, frame: CameraFrame) -> None:
         """This process' first frame: a run in progress is resumed from the checkpoint or
@@ -529,7 +538,7 @@ class FollowerNode:
         if sent is not None:
             sent(frame.t, v, omega)
         control_s = time.perf_counter() - t_c
-        self.save_checkpoint(frame)
+        self._checkpoint_due = frame  # written after the command is out: flush_checkpoint
 
         cmd = CmdVel(robot=self.name, seq=frame.seq, t=frame.t, v=v, omega=omega)
         timings: dict[str, float] = {}
@@ -606,6 +615,7 @@ def run(
         cmd_pub.put(encode(out.cmd))
         est_pub.put(encode(out.estimate))
         stats.published += 1
+        node.flush_checkpoint()
 
     try:
         receive_loop(frames, handle, stats, b, stop, done.is_set, heard=clock_seen.is_set)

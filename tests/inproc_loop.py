@@ -108,6 +108,7 @@ def run_loop(
             node = nodes[f]
             if node is not None and not inside(blind.get(f), t):
                 out = node.on_frame(source(world.poses, names.index(f), k, t))
+                node.flush_checkpoint()  # as the process does once the command is out
                 if out is not None:
                     run.outputs[f][k] = out
                     last[f] = (k, (out.cmd.v, out.cmd.omega))

@@ -229,6 +229,7 @@ def _checkpointed(tmp_path: Path) -> tuple[Scenario, Path, list[CameraFrame]]:
     frames = [source(poses, sc.names.index("left"), k, k * sc.world.dt) for k in range(100)]
     for f in frames[:60]:
         node.on_frame(f)
+        node.flush_checkpoint()
     return sc, state, frames
 
 
@@ -272,6 +273,7 @@ def test_a_checkpoint_that_cannot_be_written_is_counted_not_fatal(tmp_path: Path
     poses = np.array([r.start for r in sc.robots], dtype=np.float64)
     for k in range(3):
         assert node.on_frame(source(poses, 1, k, k * sc.world.dt)) is not None
+        node.flush_checkpoint()
     assert node.stats.extra["state_errors"] == 3
 
 
