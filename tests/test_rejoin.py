@@ -74,6 +74,17 @@ def wait_tick(path: Path, tick: int, timeout: float, world: Proc) -> int:
     raise AssertionError(f"no tick {tick} in {path} within {timeout} s\n{world.output()}")
 
 
+def around_hold(src: np.ndarray, held: int) -> tuple[int, int]:
+    """``(last tick answered before the hold at tick held, first tick answered from it on)`` in
+    one robot's command sources ``(K,) str`` (the robot may have missed the tick it died in,
+    and the new process its first one; or none, if the loss was seen between two ticks)."""
+    before = np.flatnonzero(src[:held] == "ok")
+    after = np.flatnonzero(src[held:] == "ok")
+    if before.size == 0 or after.size == 0:
+        raise AssertionError(f"no answer before or after the hold at tick {held}: {src.tolist()}")
+    return int(before[-1]), held + int(after[0])
+
+
 def start_pair(group: ProcGroup, ep: str, name: str, tmp: Path) -> tuple[Proc, Proc]:
     lead = spawn_robot(group, ep, name, "leader", "leader", tmp / "l.json", "--v", "0.4")
     fol = spawn_robot(group, ep, name, "f1", "follower", tmp / "f1.json", "--v", "0.2")
@@ -121,13 +132,10 @@ def test_world_holds_sim_time_until_a_killed_robot_is_back(
     assert 1.0 <= waited <= min(held_s + 1.0, 20.0)
     tr = read_trajectory(traj)
     src = tr.sources[tr.index("f1"), : tr.ticks[-1]]
-    ticks = np.flatnonzero(src != "ok")
-    assert ticks.size >= 1 and ticks[0] > 20
-    gap = ticks[(ticks >= ticks[0]) & (ticks <= ticks[0] + 10)]
-    last_ok, first_ok = int(gap[0]) - 1, int(gap[-1]) + 1
+    last_ok, first_ok = around_hold(src, tick)
     # in sim time at most a few ticks between its last answer and its first one after the kill:
     # the tick it died in, maybe the first one of the new process, nothing while it was down
-    assert first_ok - last_ok <= 4, src[last_ok : first_ok + 1]
+    assert last_ok >= 20 and first_ok - last_ok <= 4, src[last_ok : first_ok + 1]
     assert tr.t[first_ok] - tr.t[last_ok] <= 4 * DT + 1e-9
     assert set(src[: last_ok + 1]) == {"ok"}
     assert set(src[first_ok:]) == {"ok"}  # and it answers from then on
@@ -209,7 +217,9 @@ def test_run_with_restarts_holds_lockstep_time_and_the_follower_reacquires(
             assert run.returncode is None, run.output()
             time.sleep(0.02)
         k_kill = tail.last()
-        assert all(in_formation(sc, tail.rows[k_kill], f) for f in ("left", "right"))
+        assert all(in_formation(sc, tail.rows[k_kill], f) for f in ("left", "right")), (
+            f"not in formation at tick {k_kill}: {tail.rows[k_kill]}"
+        )
         os.kill(_robot_pid("right", str(scenario)), signal.SIGKILL)
         t_kill = time.monotonic()
         k_back = None
@@ -222,7 +232,7 @@ def test_run_with_restarts_holds_lockstep_time_and_the_follower_reacquires(
                 None,
             )  # fmt: skip
             time.sleep(0.02)
-        assert k_back is not None, "the restarted follower never re-acquired its leader"
+        assert k_back is not None, f"the restarted follower never re-acquired\n{run.output()}"
         back_wall = tail.seen_at[k_back] - t_kill
         rc = run.wait(240.0)
     tail.poll()
@@ -232,22 +242,26 @@ def test_run_with_restarts_holds_lockstep_time_and_the_follower_reacquires(
     assert stats["rejoin_wait"] == pytest.approx(0.5 + 20.0)
     waits = [w for w in stats["rejoin_waits"] if w[0] == "right"]
     assert len(waits) == 1 and waits[0][3], stats["rejoin_waits"]
-    held = waits[0][2]
-    ticks = tail.complete()
-    k_stop = next(k for k in ticks if k > k_kill and tail.rows[k]["right"][5] != "ok")
-    k_first = next(k for k in ticks if k > k_stop and tail.rows[k]["right"][5] == "ok")
-    blind = tail.t[k_first] - tail.t[k_stop]
+    _, k_held, held, _ = waits[0]
+    tr = read_trajectory(out / "trajectory.csv")
+    f = tr.index("right")
+    last_ok, first_ok = around_hold(tr.sources[f, : tr.ticks[-1]], k_held)
+    blind = tr.t[first_ok] - tr.t[last_ok] - sc.world.dt  # sim s with no command of its own
     log = (out / "logs" / "right.log").read_text(encoding="utf-8", errors="replace")
     print(
-        f"rejoin figures: world held {held:.2f} s wall; the follower missed "
-        f"{k_first - k_stop} ticks ({blind:.2f} s sim); in formation again "
-        f"{tail.t[k_back] - tail.t[k_stop]:.2f} s sim, {back_wall:.2f} s wall after SIGKILL"
+        f"rejoin figures: world held {held:.2f} s wall at tick {k_held}; the follower missed "
+        f"{first_ok - last_ok - 1} ticks ({blind:.2f} s sim); in formation again "
+        f"{tr.t[k_back] - tr.t[last_ok]:.2f} s sim, {back_wall:.2f} s wall after SIGKILL"
     )
     assert "resuming from checkpoint" in log, log[-3000:]
     assert 0.5 <= held < 20.5
-    assert blind <= 4 * sc.world.dt + 1e-9  # sim time stood still while it was down
-    lx0, lx1 = tail.rows[k_stop]["leader"][0], tail.rows[k_first]["leader"][0]
-    assert lx1 - lx0 <= 4 * sc.world.dt * 0.3 + 1e-6  # the leader waited too
+    assert k_kill <= last_ok and first_ok - last_ok <= 4  # sim time stood still while it was down
+    assert set(tr.sources[f, last_ok + 1 : first_ok]) <= {"missed"}
+    np.testing.assert_array_equal(tr.commands[f, last_ok + 1 : first_ok], 0.0)
+    lead = tr.index("leader")
+    moved = np.hypot(*(tr.poses[lead, first_ok, :2] - tr.poses[lead, last_ok, :2]))
+    assert moved <= 4 * sc.world.dt * 0.3 + 1e-6  # the leader (0.3 m/s) waited too
+    ticks = tail.complete()
     rest = [k for k in ticks if k >= k_back][:-1]
     assert len(rest) * sc.world.dt > 3.0
     assert np.mean([in_formation(sc, tail.rows[k], "right") for k in rest]) > 0.9
