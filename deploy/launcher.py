@@ -2,7 +2,9 @@
 
 1. a Zenoh router (``omniform router``) on a free loopback port;
 2. the world (``omniform world SCENARIO --connect ... --out DIR``), which waits (bounded) for
-   every robot's liveliness token and camera subscription before tick 0;
+   every robot's liveliness token and camera subscription before tick 0; with restarts and the
+   lockstep clock it also gets ``--rejoin-wait`` (:func:`rejoin_wait_for`): it holds sim time
+   while a dead robot is started again;
 3. one process per robot (``omniform robot leader|follower NAME SCENARIO --connect ...``); each
    follower keeps its checkpoint in ``DIR/state/<name>.json`` (``--state``), so that a follower
    restarted by the restart policy resumes its leader track (the files of an earlier run are
