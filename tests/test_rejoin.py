@@ -194,6 +194,31 @@ def test_world_runs_on_without_a_robot_that_does_not_come_back(
 
 
 @pytest.mark.slow
+def test_sigint_ends_a_hold_at_once(group: ProcGroup, router: str, tmp_path: Path) -> None:
+    name = unique("hold-int")
+    sc_path = write_scenario(tmp_path / "s.toml", name, duration=500.0, dt=DT)
+    out = tmp_path / "out"
+    lead, fol = start_pair(group, router, name, tmp_path)
+    world = spawn_world(group, router, sc_path, out, "--rejoin-wait", "20")
+    wait_tick(out / "trajectory.csv", 10, 60.0, world)
+    fol.kill()
+    world.wait_for_line(r"f1 lost: holding sim time", 20.0, stream="stderr")
+    t0 = time.monotonic()
+    world.signal(signal.SIGINT)
+    assert world.wait(10.0) == 0, world.output()
+    took = time.monotonic() - t0
+    assert lead.wait(30.0) == 0, lead.output()  # it saw the final clock
+    stats = json.loads((out / "world_stats.json").read_text())
+    assert stats["exit_reason"] == "signal"
+    [(robot, tick, waited, came_back)] = stats["rejoin_waits"]
+    assert (robot, came_back) == ("f1", False) and tick == stats["ticks"]
+    assert waited < took + 0.5 < 5.0  # not the 20 s bound
+    assert not any("did not come back" in line for line in world.stderr)
+    tr = read_trajectory(out / "trajectory.csv")
+    assert tr.ticks[-1] == stats["ticks"]  # every tick, then the final poses
+
+
+@pytest.mark.slow
 def test_run_with_restarts_holds_lockstep_time_and_the_follower_reacquires(
     tmp_path: Path,
 ) -> None:
