@@ -5,9 +5,11 @@ command line after ``delay(attempt)`` seconds (``initial * factor**attempt``, ca
 ``max_delay``), at most ``max_restarts`` times per robot; after that it stays dead and the run
 reports it. A restarted follower gets the same command line, hence the same checkpoint file
 (``--state``): it resumes its leader track from where the dead process left it and bridges the
-time it was down (``robots/follower.py``); the world stops waiting for it while its liveliness
-token is gone and waits again once the new process declares it. A crashed world is started again with
-``--resume``: it carries on from the last tick of its trajectory file (``deploy/resume.py``).
+time it was down (``robots/follower.py``). A realtime world stops waiting for it while its
+liveliness token is gone and waits again once the new process declares it; a lockstep world
+started by ``omniform run --restarts N`` holds sim time meanwhile (``--rejoin-wait``, bounded;
+``world_sim/node.py``). A crashed world is started again with ``--resume``: it carries on from
+the last tick of its trajectory file (``deploy/resume.py``).
 
 :class:`Restarter` is the stateful part the launcher's supervision loop calls; the policy itself is
 a frozen dataclass with a pure :meth:`RestartPolicy.delay`.
