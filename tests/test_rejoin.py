@@ -12,16 +12,15 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import Proc, ProcGroup, free_ports, omniform_cmd
+from procs import Proc, ProcGroup, omniform_cmd
 from test_netns import Tail, in_formation
-from test_restart import _robot_pid, _short_two
+from test_restart import _robot_pid, _short_two, start_run_until
 from test_world_node import write_scenario
-from test_world_process import STARTUP, spawn_robot, spawn_world, unique
+from test_world_process import spawn_robot, spawn_world, unique
 
 from omniform.bus import Keys
 from omniform.deploy import launcher
@@ -33,22 +32,6 @@ from omniform.world_sim.node import Inbox, await_rejoin
 from omniform.world_sim.trajectory import read_trajectory
 
 DT = 0.05
-
-
-@pytest.fixture
-def group() -> Iterator[ProcGroup]:
-    with ProcGroup() as g:
-        yield g
-
-
-@pytest.fixture
-def router(group: ProcGroup) -> str:
-    """A router process on a free loopback port; its endpoint."""
-    (port,) = free_ports(1)
-    ep = f"tcp/127.0.0.1:{port}"
-    p = group.spawn(omniform_cmd("router", "--listen", ep), name="router")
-    p.wait_for_line("listening on", STARTUP)
-    return ep
 
 
 def last_tick(path: Path) -> int:
@@ -232,15 +215,7 @@ def test_run_with_restarts_holds_lockstep_time_and_the_follower_reacquires(
     tail = Tail(out / "trajectory.csv", sc.names)
     cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
     with ProcGroup() as g:
-        run = g.spawn(cmd, name="run")
-        deadline = time.monotonic() + 240.0
-        while time.monotonic() < deadline:
-            tail.poll()
-            k = tail.last()
-            if k >= 0 and tail.t[k] >= kill_at:
-                break
-            assert run.returncode is None, run.output()
-            time.sleep(0.02)
+        run, deadline = start_run_until(g, cmd, tail, kill_at, 240.0)
         k_kill = tail.last()
         assert all(in_formation(sc, tail.rows[k_kill], f) for f in ("left", "right")), (
             f"not in formation at tick {k_kill}: {tail.rows[k_kill]}"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ProcGroup, free_ports, omniform_cmd
+from procs import Proc, ProcGroup, free_ports, omniform_cmd
 from test_netns import Tail, in_formation
 
 from omniform.deploy.restart import Restarter, RestartPolicy
@@ -74,6 +74,23 @@ def test_no_policy_means_no_restart(tmp_path: Path) -> None:
         assert r.check(child) is None and r.gave_up == {"once": 0} and not r.events
 
 
+def start_run_until(
+    g: ProcGroup, cmd: list[str], tail: Tail, t_sim: float, budget: float
+) -> tuple[Proc, float]:
+    """Spawn ``omniform run`` (``cmd``) in ``g`` and wait until its trajectory reaches sim time
+    ``t_sim``, at most ``budget`` wall s from now: the run and that deadline (for what follows)."""
+    run = g.spawn(cmd, name="run")
+    deadline = time.monotonic() + budget
+    while time.monotonic() < deadline:
+        tail.poll()
+        k = tail.last()
+        if k >= 0 and tail.t[k] >= t_sim:
+            return run, deadline
+        assert run.returncode is None, run.output()
+        time.sleep(0.02)
+    raise AssertionError(f"the run did not reach t = {t_sim} s within {budget} s\n{run.output()}")
+
+
 def _robot_pid(name: str, token: str) -> int:
     """The PID of the ``omniform robot ... NAME`` process whose command line has ``token``."""
     found = []
@@ -103,15 +120,7 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
     tail = Tail(out / "trajectory.csv", sc.names)
     cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
     with ProcGroup() as g:
-        run = g.spawn(cmd, name="run")
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline:
-            tail.poll()
-            k = tail.last()
-            if k >= 0 and tail.t[k] >= KILL_AT:
-                break
-            assert run.returncode is None, run.output()
-            time.sleep(0.05)
+        run, deadline = start_run_until(g, cmd, tail, KILL_AT, 120.0)
         k_kill = tail.last()
         assert all(in_formation(sc, tail.rows[k_kill], f) for f in ("left", "right"))
         os.kill(_robot_pid("right", str(scenario)), signal.SIGKILL)
@@ -192,15 +201,7 @@ def test_killed_world_is_restarted_and_the_robots_resume(tmp_path: Path) -> None
     tail = Tail(out / "trajectory.csv", sc.names)
     cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
     with ProcGroup() as g:
-        run = g.spawn(cmd, name="run")
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline:
-            tail.poll()
-            k = tail.last()
-            if k >= 0 and tail.t[k] >= KILL_AT:
-                break
-            assert run.returncode is None, run.output()
-            time.sleep(0.05)
+        run, deadline = start_run_until(g, cmd, tail, KILL_AT, 120.0)
         os.kill(_world_pid(str(scenario)), signal.SIGKILL)
         t_kill = time.monotonic()
         time.sleep(0.3)

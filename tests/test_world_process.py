@@ -10,13 +10,12 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from procs import Proc, ProcError, ProcGroup, free_ports, omniform_cmd, python_cmd
+from procs import Proc, ProcError, ProcGroup, omniform_cmd, python_cmd
 from test_world_node import arc, write_scenario
 
 from omniform.bus import BusOptions, Keys, make_config
@@ -24,22 +23,6 @@ from omniform.wire import WireError, decode_truth
 from omniform.world_sim.trajectory import read_trajectory
 
 STARTUP = 30.0  # generous bound for a process to come up on a loaded 2-core machine
-
-
-@pytest.fixture
-def group() -> Iterator[ProcGroup]:
-    with ProcGroup() as g:
-        yield g
-
-
-@pytest.fixture
-def router(group: ProcGroup) -> str:
-    """A router process on a free loopback port; its endpoint."""
-    (port,) = free_ports(1)
-    ep = f"tcp/127.0.0.1:{port}"
-    p = group.spawn(omniform_cmd("router", "--listen", ep), name="router")
-    p.wait_for_line("listening on", STARTUP)
-    return ep
 
 
 def spawn_robot(
