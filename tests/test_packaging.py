@@ -18,13 +18,25 @@ FORBIDDEN_TOP = ("control", "perception", "robots", "deploy", "world_sim", "test
 @pytest.mark.slow
 def test_wheel_installs_under_one_namespace(tmp_path: Path) -> None:
     wheel_dir = tmp_path / "wheel"
-    subprocess.run(
+    built = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheel_dir), str(ROOT)],
         check=True,
         timeout=300,
+        capture_output=True,
+        text=True,
     )
+    assert "BuildBackendWarning" not in built.stderr, built.stderr[-2000:]
     wheels = list(wheel_dir.glob("omniform-*.whl"))
     assert len(wheels) == 1
+    # the shipped data: every scenario and Zenoh config of the checkout is in the wheel
+    import zipfile
+
+    names = set(zipfile.ZipFile(wheels[0]).namelist())
+    for folder, pattern in (("scenarios", "*.toml"), ("configs", "*.json5")):
+        shipped = sorted((ROOT / "deploy" / folder).glob(pattern))
+        assert shipped
+        for f in shipped:
+            assert f"omniform/deploy/{folder}/{f.name}" in names, f.name
     env_dir = tmp_path / "venv"
     venv.EnvBuilder(with_pip=True).create(env_dir)
     py = env_dir / "bin" / "python"
