@@ -10,14 +10,16 @@ own network namespace, so no traffic can leave the machine)::
 The processes are the ones ``omniform deploy`` writes for that hosts file (secured: TLS, mutual
 TLS, user/password, access control), each started with ``ip netns exec``. A short realtime
 scenario (``features`` frames) reaches the formation; then the left follower's link is cut
-(``ip link set vf1 down``) for 3 s, longer than the 2 s lease, so the router drops the
+(``ip link set vf1 down``) for 2.5 s, longer than the 2 s lease, so the router drops the
 session: the follower must stop within the watchdog (+ one tick) while the right one and the
 leader carry on; the link comes back: the follower's session reconnects by itself, and it
 re-acquires its leader and closes the gap. Measured: stop latency and re-acquisition times
 (printed).
 
-The leader drives on at 0.3 m/s: 0.9 m further while the follower is blind, so that when the
-link returns the other follower is the nearer robot and the nearer one to the desired place.
+The leader drives on at 0.3 m/s: about 1 m further while the follower is blind (the 2.5 s cut
+and the reconnection, 0.3-0.9 s; the re-identification envelope is about 4 s, see
+docs/deploy.md), so that when the link returns the other follower is the nearer robot and the
+nearer one to the desired place.
 (Before the gap was bridged, the leader track, whose gate had grown over the blind seconds,
 took the other follower for its leader here.) The perception carries its leader track across
 the gap on the ground and re-acquires only an unambiguous candidate
@@ -54,9 +56,9 @@ SUBNET = "10.231.0"
 ROUTER_IP = f"{SUBNET}.1"
 PORT = 7447
 FOLLOWERS = ("left", "right")
-CUT_S = 3.0  # how long the link stays down (wall s): longer than the 2 s lease
+CUT_S = 2.5  # how long the link stays down (wall s): longer than the 2 s lease
 CUT_AT = 4.5  # sim s (realtime: wall s after the start); the formation is held from ~2.5 s
-SCHEDULE = [[0.0, 0.3, 0.0]]  # 0.9 m further while the link is down
+SCHEDULE = [[0.0, 0.3, 0.0]]  # about 1 m further until frames come back
 DURATION = 22.0
 
 
