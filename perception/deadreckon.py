@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from omniform.perception.camera import feedforward_matrix, lambda_for_depth, project
 from omniform.robots.unicycle import step as arc_step
 
 FloatArray = NDArray[np.float64]
@@ -62,41 +63,40 @@ def _check_depth(depth: float) -> float:
 
 def ground_of(xy: ArrayLike, xi: float, depth: float) -> FloatArray:
     """The point ``(2,)`` (camera-frame X, Y) on the plane ``depth`` below the camera imaged at
-    the calibrated ``xy (2,)``: ``lambda xy`` with ``lambda = depth / -f_xi(x, y)``."""
+    the calibrated ``xy (2,)``: ``lambda xy`` with ``lambda`` of :func:`lambda_for_depth`."""
     h = _check_depth(depth)
     p = np.asarray(xy, dtype=np.float64).reshape(2)
     if not np.all(np.isfinite(p)):
         raise DeadReckonError(f"xy={p.tolist()} is not finite")
-    r2 = float(p @ p)
-    s = math.sqrt(max(0.0, 1.0 + (1.0 - xi * xi) * r2))
-    z = (-1.0 + xi * xi * r2) / (1.0 + xi * s)  # (1)
-    if not z < 0.0:
-        raise DeadReckonError(f"xy={p.tolist()} is at or above the horizon (r = {r2**0.5:.4g})")
-    return np.asarray(p * (h / -z))
+    lam = float(lambda_for_depth(p, xi, -h))
+    if not math.isfinite(lam):
+        r = float(np.hypot(p[0], p[1]))
+        raise DeadReckonError(f"xy={p.tolist()} is at or above the horizon (r = {r:.4g})")
+    return np.asarray(p * lam)
 
 
-def _lam(p: FloatArray, xi: float, h: float) -> tuple[float, float]:
-    n = math.sqrt(float(p @ p) + h * h)
-    return h + xi * n, n
+def _image_of(p: FloatArray, xi: float, h: float) -> FloatArray:
+    """The calibrated image ``(2,)`` of the ground point ``p (2,)`` at depth ``h`` ((2))."""
+    xy, _ = project(np.array([p[0], p[1], -h]), xi)
+    return np.asarray(xy)
 
 
 def image_jacobian(p: ArrayLike, xi: float, depth: float) -> FloatArray:
-    """``(2, 2)`` Jacobian ``d xy / d p`` of the projection (2) of ``(X, Y, -depth)``:
-    ``I / lambda - xi / (n lambda^2) p p^T`` with ``lambda = depth + xi n``, ``n = |q|``."""
+    """``(2, 2)`` Jacobian ``d xy / d p`` of the projection (2) of ``(X, Y, -depth)``: the
+    first two columns of ``G`` of (8) at the point's image (a point moving on that plane)."""
     h = _check_depth(depth)
     q = np.asarray(p, dtype=np.float64).reshape(2)
-    lam, n = _lam(q, xi, h)
-    return np.asarray(np.eye(2) / lam - (xi / (n * lam * lam)) * np.outer(q, q))
+    return np.asarray(feedforward_matrix(_image_of(q, xi, h), xi, -h)[:, :2])
 
 
 def image_state(p: ArrayLike, w: ArrayLike, xi: float, depth: float) -> FloatArray:
     """Ground position ``p (2,)`` and velocity ``w (2,)`` -> image state ``(4,)``
-    ``(x, y, d_x, d_y)``: ``xy = p / lambda``, ``d = J(p) w``."""
+    ``(x, y, d_x, d_y)``: ``xy = project(p)``, ``d = J(p) w``."""
     h = _check_depth(depth)
     q = np.asarray(p, dtype=np.float64).reshape(2)
     v = np.asarray(w, dtype=np.float64).reshape(2)
-    lam, _ = _lam(q, xi, h)
-    return np.concatenate([q / lam, image_jacobian(q, xi, h) @ v])
+    xy = _image_of(q, xi, h)
+    return np.concatenate([xy, feedforward_matrix(xy, xi, -h)[:, :2] @ v])
 
 
 def image_state_jacobian(p: ArrayLike, w: ArrayLike, xi: float, depth: float) -> FloatArray:

@@ -327,6 +327,14 @@ class FollowerPerception:
             xy_s = polar_to_cartesian(np.array([robot.r_d, robot.alpha_d]))
         G = feedforward_matrix(xy_s, camera.xi, -self.ref_depth)[:, :2]
         g = float(np.linalg.svd(G, compute_uv=False)[0]) if np.all(np.isfinite(G)) else 1.0
+        # the other movers a searching track weighs a candidate against, per m^2 of ground
+        # near the leader (see clutter_density)
+        radius = cfg.clutter_radius
+        if radius <= 0.0:
+            D = float(ground_distance_for_radius(robot.r_d, camera.xi, self.ref_depth))
+            radius = 2.0 * D if math.isfinite(D) else 2.0
+        n_other = max(0, self.n_robots - 2) + cfg.other_movers
+        self._clutter_ground = float(n_other / (math.pi * radius * radius))
         self.params = TrackParams(
             gate_chi2=cfg.gate_chi2,
             lost_after=cfg.lost_after,
@@ -591,13 +599,7 @@ class FollowerPerception:
         """Other movers per unit of ground area near the leader (per m^2; see
         ``PerceptionConfig.clutter_radius``), or, given the track's image position ``xy (2,)``,
         per unit of calibrated image area there (times ``|det d p / d xy|``)."""
-        cfg = self.config
-        radius = cfg.clutter_radius
-        if radius <= 0.0:
-            D = ground_distance_for_radius(self.robot.r_d, self.camera.xi, self.ref_depth)
-            radius = 2.0 * float(D) if math.isfinite(float(D)) else 2.0
-        n = max(0, int(self.n_robots) - 2) + cfg.other_movers
-        c = float(n / (math.pi * radius * radius))
+        c = self._clutter_ground
         if xy is None:
             return c
         try:

@@ -12,7 +12,7 @@ is made by the factory (a restarted process).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +27,25 @@ from omniform.world_sim.node import make_frame_source
 from omniform.world_sim.world import World
 
 Interval = tuple[float, float]  # [start, end) sim s
+
+FORMATION_BEARING = math.radians(5.0)  # "in formation": bearing error below this (rad)
+FORMATION_DISTANCE = 0.08  # and distance error below this fraction of the desired distance
+
+
+def formation_errors(
+    sc: Scenario, follower: str, pose_f: Sequence[float], pose_l: Sequence[float]
+) -> tuple[float, float]:
+    """(|bearing error| rad, |distance error| / desired) of ``follower`` at pose ``pose_f``
+    (x, y, theta) against a leader at ``pose_l`` (x, y, ...)."""
+    f = sc.robot(follower)
+    rel = relative_pose((pose_l[0], pose_l[1], 0.0), tuple(pose_f[:3]))
+    e_b = (math.atan2(rel[1], rel[0]) - f.alpha_d + math.pi) % (2 * math.pi) - math.pi
+    D = float(ground_distance_for_radius(f.r_d, sc.world.xi, sc.world.reference_depth))
+    return abs(e_b), abs(math.hypot(rel[0], rel[1]) - D) / D
+
+
+def in_formation_errors(e_b: float, e_d: float) -> bool:
+    return e_b < FORMATION_BEARING and e_d < FORMATION_DISTANCE
 
 
 @dataclass
@@ -50,17 +69,13 @@ class LoopRun:
         """(|bearing error| rad, |distance error| / desired) of ``follower`` at tick ``k``
         against ``leader`` (default: the robot it follows)."""
         sc = self.scenario
-        f = sc.robot(follower)
         names = sc.names
-        lead = leader if leader is not None else str(f.follows)
-        rel = relative_pose(self.poses[k, names.index(lead)], self.poses[k, names.index(follower)])
-        e_b = (math.atan2(rel[1], rel[0]) - f.alpha_d + math.pi) % (2 * math.pi) - math.pi
-        D = float(ground_distance_for_radius(f.r_d, sc.world.xi, sc.world.reference_depth))
-        return abs(e_b), abs(math.hypot(rel[0], rel[1]) - D) / D
+        lead = leader if leader is not None else str(sc.robot(follower).follows)
+        pose_f, pose_l = self.poses[k, names.index(follower)], self.poses[k, names.index(lead)]
+        return formation_errors(sc, follower, pose_f, pose_l)
 
     def in_formation(self, k: int, follower: str, leader: str | None = None) -> bool:
-        e_b, e_d = self.errors(k, follower, leader)
-        return e_b < math.radians(5.0) and e_d < 0.08
+        return in_formation_errors(*self.errors(k, follower, leader))
 
 
 def run_loop(

@@ -30,7 +30,6 @@ it follows again, never the other follower.
 from __future__ import annotations
 
 import json
-import math
 import os
 import shlex
 import shutil
@@ -43,11 +42,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from inproc_loop import formation_errors, in_formation_errors
 from procs import Proc, ProcGroup
 
 from omniform.cli import main as omniform_main
 from omniform.deploy.scenario import Scenario, load_scenario
-from omniform.perception.camera import ground_distance_for_radius
 
 pytestmark = [pytest.mark.net, pytest.mark.slow]
 
@@ -188,22 +187,14 @@ def errors(
 ) -> tuple[float, float]:
     """(|bearing error| rad, |distance error| / desired) of ``follower`` in one tick, against
     ``leader`` (default: the robot it follows)."""
-    f = sc.robot(follower)
-    fx, fy, fth = row[follower][:3]
-    lx, ly = row[leader if leader is not None else str(f.follows)][:2]
-    dx, dy = lx - fx, ly - fy
-    c, s = math.cos(fth), math.sin(fth)
-    bx, by = c * dx + s * dy, -s * dx + c * dy
-    e_b = (math.atan2(by, bx) - f.alpha_d + math.pi) % (2 * math.pi) - math.pi
-    D = float(ground_distance_for_radius(f.r_d, sc.world.xi, sc.world.reference_depth))
-    return abs(e_b), abs(math.hypot(bx, by) - D) / D
+    lead = leader if leader is not None else str(sc.robot(follower).follows)
+    return formation_errors(sc, follower, row[follower][:3], row[lead][:3])
 
 
 def in_formation(
     sc: Scenario, row: dict[str, Row], follower: str, leader: str | None = None
 ) -> bool:
-    e_b, e_d = errors(sc, row, follower, leader)
-    return e_b < math.radians(5.0) and e_d < 0.08
+    return in_formation_errors(*errors(sc, row, follower, leader))
 
 
 def wait_until(tail: Tail, world: Proc, pred: object, timeout: float) -> int:

@@ -73,7 +73,8 @@ def _nodes(
 def _image_of(run: LoopRun, k: int, who: str, viewer: str) -> np.ndarray:
     names = run.scenario.names
     rel = relative_pose(run.poses[k, names.index(who)], run.poses[k, names.index(viewer)])
-    xy, _ = project(np.array([[rel[0], rel[1], -run.scenario.world.reference_depth]]), 1.0)
+    w = run.scenario.world
+    xy, _ = project(np.array([[rel[0], rel[1], -w.reference_depth]]), w.xi)
     return np.asarray(xy[0])
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import Proc, ProcGroup, omniform_cmd
-from test_netns import Tail, in_formation
-from test_restart import _robot_pid, _short_two, start_run_until
+from procs import Proc, ProcGroup
+from test_netns import in_formation
+from test_restart import _robot_pid, restart_run, start_run_until
 from test_world_node import write_scenario
 from test_world_process import spawn_robot, spawn_world, unique
 
@@ -209,11 +209,7 @@ def test_run_with_restarts_holds_lockstep_time_and_the_follower_reacquires(
     # world holds sim time while the SIGKILLed follower is restarted, so the leader has not
     # moved on when the new process resumes from its checkpoint and re-acquires it
     kill_at = 4.0
-    scenario = _short_two(tmp_path, "rejoin-two.toml", 12.0)
-    sc = load_scenario(scenario)
-    out = tmp_path / "out"
-    tail = Tail(out / "trajectory.csv", sc.names)
-    cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
+    scenario, sc, out, tail, cmd = restart_run(tmp_path, "rejoin-two.toml", 12.0)
     with ProcGroup() as g:
         run, deadline = start_run_until(g, cmd, tail, kill_at, 240.0)
         k_kill = tail.last()

@@ -16,7 +16,7 @@ from procs import Proc, ProcGroup, free_ports, omniform_cmd
 from test_netns import Tail, in_formation
 
 from omniform.deploy.restart import Restarter, RestartPolicy
-from omniform.deploy.scenario import load_scenario
+from omniform.deploy.scenario import Scenario, load_scenario
 from omniform.deploy.supervisor import Supervisor
 
 REPO = Path(__file__).resolve().parent.parent
@@ -91,8 +91,9 @@ def start_run_until(
     raise AssertionError(f"the run did not reach t = {t_sim} s within {budget} s\n{run.output()}")
 
 
-def _robot_pid(name: str, token: str) -> int:
-    """The PID of the ``omniform robot ... NAME`` process whose command line has ``token``."""
+def _pid_of(*words: str, token: str, unless: str | None = None) -> int:
+    """The PID of the one process whose argv holds every one of ``words`` (as whole arguments),
+    an argument containing ``token``, and not ``unless``."""
     found = []
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
@@ -101,10 +102,31 @@ def _robot_pid(name: str, token: str) -> int:
             args = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"robot" in args and name.encode() in args and any(token.encode() in a for a in args):
+        if not all(w.encode() in args for w in words) or (unless and unless.encode() in args):
+            continue
+        if any(token.encode() in a for a in args):
             found.append(int(entry))
     assert len(found) == 1, found
     return found[0]
+
+
+def _robot_pid(name: str, token: str) -> int:
+    """The PID of the ``omniform robot ... NAME`` process whose command line has ``token``."""
+    return _pid_of("robot", name, token=token)
+
+
+def restart_run(
+    tmp_path: Path, name: str, duration: float, clock: str = "lockstep"
+) -> tuple[Path, Scenario, Path, Tail, list[str]]:
+    """short-two as ``name`` (see :func:`_short_two`) and what it takes to run it under
+    ``omniform run --restarts 2``: its file, the scenario, the output folder, a tail of its
+    trajectory and the command."""
+    scenario = _short_two(tmp_path, name, duration, clock=clock)
+    sc = load_scenario(scenario)
+    out = tmp_path / "out"
+    tail = Tail(out / "trajectory.csv", sc.names)
+    cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
+    return scenario, sc, out, tail, cmd
 
 
 @pytest.mark.slow
@@ -114,11 +136,9 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
     # its checkpoint (out/state/right.json) and bridges the time it was down. (In lockstep the
     # world runs on faster than real time without it: many sim seconds pass, too many to
     # bridge, and the restarted follower then stops rather than guess.)
-    scenario = _short_two(tmp_path, "restart-two.toml", DURATION, clock="realtime")
-    sc = load_scenario(scenario)
-    out = tmp_path / "out"
-    tail = Tail(out / "trajectory.csv", sc.names)
-    cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
+    scenario, sc, out, tail, cmd = restart_run(
+        tmp_path, "restart-two.toml", DURATION, clock="realtime"
+    )
     with ProcGroup() as g:
         run, deadline = start_run_until(g, cmd, tail, KILL_AT, 120.0)
         k_kill = tail.last()
@@ -177,29 +197,14 @@ def test_killed_follower_is_restarted_and_reacquires_its_leader(tmp_path: Path) 
 
 
 def _world_pid(token: str) -> int:
-    found = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            args = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"world" in args and any(token.encode() in a for a in args) and b"run" not in args:
-            found.append(int(entry))
-    assert len(found) == 1, found
-    return found[0]
+    return _pid_of("world", token=token, unless="run")
 
 
 @pytest.mark.slow
 def test_killed_world_is_restarted_and_the_robots_resume(tmp_path: Path) -> None:
     from omniform.world_sim.trajectory import read_trajectory
 
-    scenario = _short_two(tmp_path, "world-restart.toml", 12.0)
-    sc = load_scenario(scenario)
-    out = tmp_path / "out"
-    tail = Tail(out / "trajectory.csv", sc.names)
-    cmd = omniform_cmd("run", str(scenario), "--out", str(out), "--restarts", "2", "--no-plots")
+    scenario, sc, out, tail, cmd = restart_run(tmp_path, "world-restart.toml", 12.0)
     with ProcGroup() as g:
         run, deadline = start_run_until(g, cmd, tail, KILL_AT, 120.0)
         os.kill(_world_pid(str(scenario)), signal.SIGKILL)
